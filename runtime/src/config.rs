@@ -165,6 +165,8 @@ pub struct RunConfig {
     pub restart_delay_s: f64,
     /// End the run when the simulated plant crashes.
     pub stop_on_crash: bool,
+    /// Record the run with `valhil-logger` (a Rerun `.rrd` file next to the run folder).
+    pub logger: bool,
     /// Loop rates.
     pub rates: RatesConfig,
     /// Tic boards.
@@ -188,6 +190,7 @@ impl Default for RunConfig {
             max_restarts: 3,
             restart_delay_s: 0.5,
             stop_on_crash: true,
+            logger: true,
             rates: RatesConfig::default(),
             tic: TicConfig::default(),
             esc: valhil_drivers::esc::EscDriverConfig::default(),

@@ -63,6 +63,13 @@ enum Command {
         /// Print the summary as one JSON document on stdout.
         #[arg(long)]
         json: bool,
+        /// Where the logger writes the Rerun recording [default: runs/<stamp>-<airframe>.rrd].
+        #[arg(long)]
+        rrd: Option<PathBuf>,
+        /// Also stream the recording live to a Rerun viewer, e.g.
+        /// rerun+http://127.0.0.1:9876/proxy.
+        #[arg(long)]
+        connect: Option<String>,
     },
     /// Run one node of a HIL run (`valhil run` starts them; systemd units too).
     Node {
@@ -555,6 +562,8 @@ fn main() -> Result<()> {
             payload_kg,
             bus,
             json,
+            rrd,
+            connect,
         } => {
             let opts = valhil_runtime::run::RunOptions {
                 config,
@@ -563,6 +572,8 @@ fn main() -> Result<()> {
                 payload_kg,
                 bus,
                 live: !json,
+                rrd,
+                connect,
             };
             let summary = valhil_runtime::run::run(&opts, stop_flag()?)?;
             if json {

@@ -47,6 +47,10 @@ pub struct RunOptions {
     pub bus: Option<String>,
     /// Print a live status line when stderr is a terminal.
     pub live: bool,
+    /// Where the logger writes the run's Rerun recording [default: `runs/<stamp>-<airframe>.rrd`].
+    pub rrd: Option<PathBuf>,
+    /// Also stream the recording to a Rerun viewer at this URL.
+    pub connect: Option<String>,
 }
 
 /// Loop figures of one node in the summary.
@@ -111,6 +115,12 @@ pub struct RunSummary {
     pub state_to_command_median_us: f64,
     /// The run folder (config, logs).
     pub run_dir: PathBuf,
+    /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`).
+    pub rrd: Option<PathBuf>,
+    /// Samples the logger recorded, from its exit report.
+    pub logger_samples: Option<u64>,
+    /// Samples the logger lost (its subscribers' sequence gaps), from its exit report.
+    pub logger_lost_samples: Option<u64>,
     /// Criteria used.
     pub criteria: crate::config::Criteria,
 }
@@ -195,6 +205,80 @@ fn spawn_node(
         .with_context(|| format!("spawning the {} node", name.name()))
 }
 
+/// The logger process (`valhil-logger`) and the lines it prints on stdout.
+struct LoggerProc {
+    child: Child,
+    lines: std::sync::mpsc::Receiver<String>,
+    rrd: PathBuf,
+}
+
+/// Starts `valhil-logger` from next to `exe` and waits until it has subscribed (it prints
+/// `ready`). The logger is not needed to fly: when it is missing or fails to start, warns and
+/// returns `None`.
+fn spawn_logger(
+    exe: &Path,
+    config: &Path,
+    prefix: &str,
+    rrd: &Path,
+    connect: Option<&str>,
+) -> Option<LoggerProc> {
+    let bin = exe.with_file_name("valhil-logger");
+    if !bin.exists() {
+        eprintln!(
+            "valhil run: warning: {} not found, the run is not recorded (build it with `cargo build -p valhil-logger`)",
+            bin.display()
+        );
+        return None;
+    }
+    let mut cmd = Command::new(&bin);
+    cmd.args(["--prefix", prefix, "--ready", "--json", "--config"])
+        .arg(config)
+        .arg("--rrd")
+        .arg(rrd)
+        .stdout(Stdio::piped());
+    if let Some(url) = connect {
+        cmd.args(["--connect", url]);
+    }
+    let mut child = match cmd.spawn() {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!(
+                "valhil run: warning: starting {}: {e}; the run is not recorded",
+                bin.display()
+            );
+            return None;
+        }
+    };
+    let Some(stdout) = child.stdout.take() else {
+        let _ = child.kill();
+        let _ = child.wait();
+        return None;
+    };
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    match rx.recv_timeout(Duration::from_secs(30)) {
+        Ok(line) if line == "ready" => Some(LoggerProc {
+            child,
+            lines: rx,
+            rrd: rrd.to_path_buf(),
+        }),
+        other => {
+            eprintln!(
+                "valhil run: warning: valhil-logger did not report ready ({other:?}); the run is not recorded"
+            );
+            let _ = child.kill();
+            let _ = child.wait();
+            None
+        }
+    }
+}
+
 fn terminate(child: &mut Child) {
     if let Ok(pid) = i32::try_from(child.id()) {
         // SAFETY: kill(2) with a child's pid and SIGTERM has no memory effects.
@@ -257,6 +341,23 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     }
     let mut bus = open_bus(&cfg.run.bus, &BusOptions::default())
         .with_context(|| format!("opening CAN bus `{}` to watch it", cfg.run.bus))?;
+
+    // The logger first, so that it sees the nodes' first samples.
+    let rrd_path = opts
+        .rrd
+        .clone()
+        .unwrap_or_else(|| run_dir.with_extension("rrd"));
+    let mut logger = if cfg.run.logger {
+        spawn_logger(
+            &exe,
+            &config_path,
+            &prefix,
+            &rrd_path,
+            opts.connect.as_deref(),
+        )
+    } else {
+        None
+    };
 
     // Start the nodes: the plant first, for its Tic pty.
     let mut procs: Vec<NodeProc> = Vec::new();
@@ -374,7 +475,13 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
                 );
             }
         }
-        // Supervise.
+        // Supervise. A dead logger is reported, not fatal: the run does not need it.
+        if let Some(l) = &mut logger
+            && let Ok(Some(status)) = l.child.try_wait()
+        {
+            eprintln!("valhil run: warning: valhil-logger exited ({status}); recording stopped");
+            logger = None;
+        }
         for p in &mut procs {
             if let Some(at) = p.restart_at {
                 if Instant::now() >= at && !stop.load(Ordering::SeqCst) {
@@ -458,6 +565,21 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     for p in &mut procs {
         wait_or_kill(&mut p.child, Duration::from_secs(5));
     }
+    // The logger last: it drains what the nodes sent last, finishes the file and reports.
+    let mut rrd = None;
+    let mut logger_samples = None;
+    let mut logger_lost_samples = None;
+    if let Some(mut l) = logger.take() {
+        terminate(&mut l.child);
+        wait_or_kill(&mut l.child, Duration::from_secs(20));
+        while let Ok(line) = l.lines.try_recv() {
+            if let Ok(doc) = serde_json::from_str::<serde_json::Value>(&line) {
+                logger_samples = doc["samples"].as_u64();
+                logger_lost_samples = doc["lost"].as_u64();
+            }
+        }
+        rrd = Some(l.rrd);
+    }
     for (n, sub) in &mut health_subs {
         if let Ok(Some(h)) = sub.latest() {
             health.insert(
@@ -517,6 +639,9 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         lost_samples: lost,
         state_to_command_median_us: median_us,
         run_dir,
+        rrd,
+        logger_samples,
+        logger_lost_samples,
         criteria: cfg.criteria,
     })
 }
@@ -555,6 +680,17 @@ impl RunSummary {
             );
         }
         s += &format!("  run folder: {}\n", self.run_dir.display());
+        if let Some(rrd) = &self.rrd {
+            s += &format!(
+                "  recording: {} ({} samples, {} lost; view it with `rerun {}`)\n",
+                rrd.display(),
+                self.logger_samples
+                    .map_or_else(|| "?".to_string(), |n| n.to_string()),
+                self.logger_lost_samples
+                    .map_or_else(|| "?".to_string(), |n| n.to_string()),
+                rrd.display()
+            );
+        }
         s
     }
 }

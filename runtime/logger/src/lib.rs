@@ -1,0 +1,782 @@
+//! # valhil-logger
+//!
+//! Records every stream of a valhil HIL run into Rerun: an `.rrd` file written as the run goes
+//! (flushed every second, so a killed logger leaves a readable file) and, optionally, a live
+//! viewer over gRPC.
+//!
+//! The logger is *not* real time and never blocks a loop: it only reads the run's iceoryx2
+//! services (`valhil/<prefix>/<stream>`), draining every subscriber each tick (50 Hz by
+//! default) and sending what it gathered in columns ([`rerun::RecordingStream::send_columns`])
+//! every batch (200 ms by default), one chunk per scalar per batch, so 1 kHz streams stay
+//! cheap. Samples a full subscriber buffer overwrote are counted ([`LoggerReport::lost`]).
+//!
+//! What is logged (see [`schema`] for every scalar path):
+//!
+//! | entity | from | what |
+//! |---|---|---|
+//! | `vehicle/state/…` | `state` | estimate: `position_m/x`, `velocity_m_s/…`, `attitude_rad/roll`, … |
+//! | `vehicle/setpoint/…` | `setpoint` | reference: `position_m/x`, `yaw_rad`, `phase`, … |
+//! | `vehicle/command/…` | `command` | `rotor_speed_rad_s/m1`, `arm_m/1`, saturation flags, … |
+//! | `vehicle/feedback/…` | `feedback` | `rotor_speed_rad_s/m1`, `esc/1/rpm`, `tic/1/…`, failsafe, … |
+//! | `vehicle/truth/…` | `truth` | the simulated plant's state and inputs |
+//! | `health/<node>/…` | `health/<node>` | `rate_hz`, `jitter_p99_us`, `exec_p99_us`, … |
+//! | `events` | `events`, `operator` | `TextLog` with the event's level |
+//! | `world/vehicle` | `truth` | `Transform3D`: position and ZYX Euler attitude |
+//! | `world/vehicle/arms` | `truth` | `LineStrips3D`: the four arms at their current lengths |
+//! | `world/path` | config | `LineStrips3D` and `Points3D` of the mission's waypoints (static) |
+//! | `world/trajectory` | `truth` | `LineStrips3D`: the path flown so far |
+//!
+//! Timelines: `time`, the samples' own `CLOCK_MONOTONIC` stamps as a duration since the first
+//! sample the logger saw, and `sequence`, the producer's sequence number of each sample.
+
+pub mod schema;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use rerun::external::re_uri::RedapUri;
+use rerun::sink::{FileSink, GrpcSink};
+use rerun::{RecordingStream, RecordingStreamBuilder, TimeColumn};
+use serde::Serialize;
+use valhil_runtime::samples::{
+    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId, OperatorCommand,
+    PlantTruth, Sample, SetpointSample, StateEstimate, operator_code,
+};
+use valhil_runtime::services::{SampleSubscriber, ServiceError, ServiceSet, Stream};
+
+use crate::schema::Channels;
+
+/// The application id of valhil recordings in Rerun.
+pub const APP_ID: &str = "valhil";
+
+/// The nodes whose `health/<node>` stream the logger records.
+pub const HEALTH_NODES: [NodeId; 4] = [
+    NodeId::Plant,
+    NodeId::Sensors,
+    NodeId::Control,
+    NodeId::Actuators,
+];
+
+/// Why the logger failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LoggerError {
+    /// Opening or reading the run's services failed.
+    #[error(transparent)]
+    Service(#[from] ServiceError),
+    /// Creating the recording, its file or its connection failed.
+    #[error("rerun recording: {0}")]
+    Recording(String),
+    /// A `--connect` URL that is not a Rerun proxy URL.
+    #[error("--connect {url:?}: {why} (expected e.g. rerun+http://127.0.0.1:9876/proxy)")]
+    BadUrl {
+        /// The URL given.
+        url: String,
+        /// What is wrong with it.
+        why: String,
+    },
+}
+
+impl LoggerError {
+    fn rec(e: impl std::fmt::Display) -> Self {
+        Self::Recording(e.to_string())
+    }
+}
+
+/// What the logger records and where.
+#[derive(Debug, Clone)]
+pub struct LoggerOptions {
+    /// Run prefix (`valhil/<prefix>/<stream>`).
+    pub prefix: String,
+    /// The `.rrd` file to write.
+    pub rrd: PathBuf,
+    /// Also stream to a viewer at this URL (`rerun+http://127.0.0.1:9876/proxy`).
+    pub connect: Option<String>,
+    /// Horizontal waypoints at `altitude_m`, drawn as the path (`world/path`).
+    pub waypoints_m: Vec<[f64; 2]>,
+    /// The mission's flight altitude (m).
+    pub altitude_m: f64,
+    /// How often the subscribers are drained.
+    pub tick: Duration,
+    /// How often the gathered samples are sent to Rerun.
+    pub batch: Duration,
+    /// How often the recording is flushed to its sinks (file and viewer).
+    pub flush: Duration,
+}
+
+impl LoggerOptions {
+    /// Options with the default timing (drain at 50 Hz, batch every 200 ms, flush every 1 s).
+    pub fn new(prefix: impl Into<String>, rrd: impl Into<PathBuf>) -> Self {
+        Self {
+            prefix: prefix.into(),
+            rrd: rrd.into(),
+            connect: None,
+            waypoints_m: Vec::new(),
+            altitude_m: 0.0,
+            tick: Duration::from_millis(20),
+            batch: Duration::from_millis(200),
+            flush: Duration::from_secs(1),
+        }
+    }
+}
+
+/// Samples received and lost on one stream.
+#[derive(Debug, Clone, Serialize, Default, PartialEq, Eq)]
+pub struct StreamCount {
+    /// Stream name (`state`, `health/control`, …).
+    pub stream: String,
+    /// Samples logged.
+    pub received: u64,
+    /// Samples lost (sequence gaps: a full subscriber buffer overwrote them).
+    pub lost: u64,
+}
+
+/// What the logger did, printed at exit.
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct LoggerReport {
+    /// The file written.
+    pub rrd: PathBuf,
+    /// Samples logged, all streams.
+    pub samples: u64,
+    /// Samples lost, all streams (sum of the subscribers' lost counts).
+    pub lost: u64,
+    /// Per stream.
+    pub streams: Vec<StreamCount>,
+    /// Wall time the logger ran (s).
+    pub elapsed_s: f64,
+    /// Time spent draining and sending, not sleeping (s).
+    pub busy_s: f64,
+    /// Samples logged per second of busy time: what the logger could sustain.
+    pub throughput_samples_per_busy_s: f64,
+}
+
+impl LoggerReport {
+    /// One line for the console.
+    pub fn render(&self) -> String {
+        format!(
+            "valhil-logger: {} samples in {:.1} s ({:.0} samples/s, busy {:.1} %: {:.0} samples per busy s), lost {} -> {}",
+            self.samples,
+            self.elapsed_s,
+            if self.elapsed_s > 0.0 {
+                self.samples as f64 / self.elapsed_s
+            } else {
+                0.0
+            },
+            if self.elapsed_s > 0.0 {
+                100.0 * self.busy_s / self.elapsed_s
+            } else {
+                0.0
+            },
+            self.throughput_samples_per_busy_s,
+            self.lost,
+            self.rrd.display()
+        )
+    }
+}
+
+/// One stream of scalars: its subscriber, its entity paths and the samples gathered since the
+/// last batch.
+struct ScalarStream<T: Sample + Channels> {
+    name: String,
+    sub: SampleSubscriber<T>,
+    paths: Vec<String>,
+    pending: Vec<T>,
+    scratch: Vec<f64>,
+}
+
+impl<T: Sample + Channels> ScalarStream<T> {
+    fn new(set: &ServiceSet, stream: Stream, root: &str) -> Result<Self, ServiceError> {
+        Ok(Self {
+            name: stream.name(),
+            sub: set.subscriber::<T>(stream)?,
+            paths: T::names(root),
+            pending: Vec::new(),
+            scratch: Vec::new(),
+        })
+    }
+
+    fn drain(&mut self) -> Result<usize, ServiceError> {
+        let pending = &mut self.pending;
+        self.sub.drain(|s| pending.push(*s))
+    }
+
+    fn first_ns(&self) -> Option<u64> {
+        self.pending.first().map(Sample::timestamp_ns)
+    }
+
+    /// Sends the pending samples, one `send_columns` per scalar path.
+    fn send(&mut self, rec: &RecordingStream, t0: u64) -> Result<(), LoggerError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let rows = self.pending.len();
+        let width = self.paths.len();
+        self.scratch.clear();
+        self.scratch.reserve(rows * width);
+        for s in &self.pending {
+            s.values(&mut self.scratch);
+        }
+        let (time, seq) = time_columns(&self.pending, t0);
+        for (c, path) in self.paths.iter().enumerate() {
+            let column = (0..rows).map(|r| self.scratch[r * width + c]);
+            let scalars = rerun::Scalars::new(column)
+                .columns_of_unit_batches()
+                .map_err(LoggerError::rec)?;
+            rec.send_columns(path.as_str(), [time.clone(), seq.clone()], scalars)
+                .map_err(LoggerError::rec)?;
+        }
+        self.pending.clear();
+        Ok(())
+    }
+
+    fn count(&self) -> StreamCount {
+        let st = self.sub.stats();
+        StreamCount {
+            stream: self.name.clone(),
+            received: st.received,
+            lost: st.lost,
+        }
+    }
+}
+
+/// Signed nanoseconds of `t` since `t0`.
+fn since(t: u64, t0: u64) -> i64 {
+    let d = i128::from(t) - i128::from(t0);
+    d.clamp(i128::from(i64::MIN), i128::from(i64::MAX)) as i64
+}
+
+/// The `time` and `sequence` columns of a batch of samples.
+fn time_columns<T: Sample>(samples: &[T], t0: u64) -> (TimeColumn, TimeColumn) {
+    let time = TimeColumn::new_duration_nanos(
+        "time",
+        samples
+            .iter()
+            .map(|s| since(s.timestamp_ns(), t0))
+            .collect::<Vec<_>>(),
+    );
+    let seq = TimeColumn::new_sequence(
+        "sequence",
+        samples
+            .iter()
+            .map(|s| i64::try_from(s.sequence()).unwrap_or(i64::MAX))
+            .collect::<Vec<_>>(),
+    );
+    (time, seq)
+}
+
+/// The rotation quaternion `[x, y, z, w]` of ZYX Euler angles (roll about x, then pitch about
+/// y, then yaw about z, applied as `R = Rz(yaw) Ry(pitch) Rx(roll)`).
+///
+/// ```
+/// let q = valhil_logger::quaternion_zyx([0.0, 0.0, std::f64::consts::FRAC_PI_2]);
+/// assert!((q[2] - 0.5f32.sqrt()).abs() < 1e-6 && (q[3] - 0.5f32.sqrt()).abs() < 1e-6);
+/// ```
+pub fn quaternion_zyx([roll, pitch, yaw]: [f64; 3]) -> [f32; 4] {
+    let (sr, cr) = (roll / 2.0).sin_cos();
+    let (sp, cp) = (pitch / 2.0).sin_cos();
+    let (sy, cy) = (yaw / 2.0).sin_cos();
+    [
+        (sr * cp * cy - cr * sp * sy) as f32,
+        (cr * sp * cy + sr * cp * sy) as f32,
+        (cr * cp * sy - sr * sp * cy) as f32,
+        (cr * cp * cy + sr * sp * sy) as f32,
+    ]
+}
+
+/// The four arms as line strips from the body origin, body frame: M1 at +x, M2 at -y, M3 at
+/// -x, M4 at +y, each `arm_m[i]` long.
+///
+/// ```
+/// let s = valhil_logger::arm_strips([0.1, 0.2, 0.3, 0.4]);
+/// assert_eq!(s[1][1], [0.0, -0.2, 0.0]);
+/// assert_eq!(s[3][1], [0.0, 0.4, 0.0]);
+/// ```
+pub fn arm_strips(arm_m: [f64; 4]) -> [[[f32; 3]; 2]; 4] {
+    let l = arm_m.map(|a| a as f32);
+    [
+        [[0.0; 3], [l[0], 0.0, 0.0]],
+        [[0.0; 3], [0.0, -l[1], 0.0]],
+        [[0.0; 3], [-l[2], 0.0, 0.0]],
+        [[0.0; 3], [0.0, l[3], 0.0]],
+    ]
+}
+
+/// The default viewer layout sent with every recording: the 3D scene and the events on the
+/// left, tabs of time series (position, rotors, arms, loop health) on the right.
+pub fn blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{
+        Blueprint, Horizontal, Spatial3DView, Tabs, TextLogView, TimeSeriesView, Vertical,
+    };
+    let series = |name: &str, queries: &[&str]| {
+        TimeSeriesView::new(name)
+            .with_origin("/")
+            .with_contents(queries.iter().map(|q| format!("+ {q}")))
+    };
+    Blueprint::new(Horizontal::new([
+        Vertical::new([
+            Spatial3DView::new("vehicle").with_origin("world").into(),
+            TextLogView::new("events").with_origin("events").into(),
+        ])
+        .with_row_shares([3.0, 1.0])
+        .into(),
+        Tabs::new([
+            series(
+                "position",
+                &[
+                    "vehicle/truth/position_m/**",
+                    "vehicle/setpoint/position_m/**",
+                    "vehicle/state/position_m/**",
+                ],
+            )
+            .into(),
+            series(
+                "rotors",
+                &[
+                    "vehicle/command/rotor_speed_rad_s/**",
+                    "vehicle/feedback/rotor_speed_rad_s/**",
+                ],
+            )
+            .into(),
+            series(
+                "arms",
+                &["vehicle/command/arm_m/**", "vehicle/feedback/arm_m/**"],
+            )
+            .into(),
+            series("loops", &["health/**"]).into(),
+        ])
+        .into(),
+    ]))
+}
+
+/// Trajectory points are kept at most this often (s of sample time).
+const TRAJECTORY_STEP_NS: u64 = 50_000_000;
+
+/// The logger: subscribers, the recording and what is pending.
+pub struct Logger {
+    rec: RecordingStream,
+    rrd: PathBuf,
+    state: ScalarStream<StateEstimate>,
+    setpoint: ScalarStream<SetpointSample>,
+    command: ScalarStream<ActuatorCommand>,
+    feedback: ScalarStream<ActuatorFeedback>,
+    truth: ScalarStream<PlantTruth>,
+    health: Vec<ScalarStream<LoopHealth>>,
+    events: SampleSubscriber<Event>,
+    operator: SampleSubscriber<OperatorCommand>,
+    pending_events: Vec<Event>,
+    pending_operator: Vec<OperatorCommand>,
+    trajectory: Vec<[f32; 3]>,
+    last_trajectory_ns: Option<u64>,
+    t0: Option<u64>,
+    // Dropped last: the ports above belong to it.
+    _services: ServiceSet,
+}
+
+impl Logger {
+    /// Opens the run's services and the recording, and logs the static scene (coordinates,
+    /// path).
+    pub fn new(opts: &LoggerOptions) -> Result<Self, LoggerError> {
+        let services = ServiceSet::builder()
+            .prefix(&opts.prefix)
+            .node_name("valhil-logger")
+            .subscriber_buffer(valhil_runtime::services::MAX_SUBSCRIBER_BUFFER)
+            .build()?;
+        let mut health = Vec::new();
+        for n in HEALTH_NODES {
+            health.push(ScalarStream::new(
+                &services,
+                Stream::Health(n),
+                &format!("health/{n}"),
+            )?);
+        }
+        let logger_streams = (
+            ScalarStream::new(&services, Stream::State, "vehicle/state")?,
+            ScalarStream::new(&services, Stream::Setpoint, "vehicle/setpoint")?,
+            ScalarStream::new(&services, Stream::Command, "vehicle/command")?,
+            ScalarStream::new(&services, Stream::Feedback, "vehicle/feedback")?,
+            ScalarStream::new(&services, Stream::Truth, "vehicle/truth")?,
+            services.subscriber::<Event>(Stream::Events)?,
+            services.subscriber::<OperatorCommand>(Stream::Operator)?,
+        );
+        let rec = open_recording(opts)?;
+        let (state, setpoint, command, feedback, truth, events, operator) = logger_streams;
+        let logger = Self {
+            rec,
+            rrd: opts.rrd.clone(),
+            state,
+            setpoint,
+            command,
+            feedback,
+            truth,
+            health,
+            events,
+            operator,
+            pending_events: Vec::new(),
+            pending_operator: Vec::new(),
+            trajectory: Vec::new(),
+            last_trajectory_ns: None,
+            t0: None,
+            _services: services,
+        };
+        logger.log_static(opts)?;
+        Ok(logger)
+    }
+
+    fn log_static(&self, opts: &LoggerOptions) -> Result<(), LoggerError> {
+        let rec = &self.rec;
+        blueprint()
+            .send(rec, rerun::blueprint::BlueprintActivation::default())
+            .map_err(LoggerError::rec)?;
+        rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
+            .map_err(LoggerError::rec)?;
+        if !opts.waypoints_m.is_empty() {
+            let alt = opts.altitude_m as f32;
+            let pts: Vec<[f32; 3]> = opts
+                .waypoints_m
+                .iter()
+                .map(|[x, y]| [*x as f32, *y as f32, alt])
+                .collect();
+            rec.log_static(
+                "world/path",
+                &rerun::LineStrips3D::new([pts.clone()])
+                    .with_colors([rerun::Color::from_rgb(120, 120, 120)]),
+            )
+            .map_err(LoggerError::rec)?;
+            rec.log_static(
+                "world/path/waypoints",
+                &rerun::Points3D::new(pts)
+                    .with_radii([0.08])
+                    .with_colors([rerun::Color::from_rgb(250, 200, 40)]),
+            )
+            .map_err(LoggerError::rec)?;
+        }
+        Ok(())
+    }
+
+    /// Takes every queued sample off every subscriber; returns how many.
+    pub fn drain(&mut self) -> Result<usize, LoggerError> {
+        let mut n = self.state.drain()?;
+        n += self.setpoint.drain()?;
+        n += self.command.drain()?;
+        n += self.feedback.drain()?;
+        n += self.truth.drain()?;
+        for h in &mut self.health {
+            n += h.drain()?;
+        }
+        let ev = &mut self.pending_events;
+        n += self.events.drain(|e| ev.push(*e))?;
+        let op = &mut self.pending_operator;
+        n += self.operator.drain(|o| op.push(*o))?;
+        Ok(n)
+    }
+
+    fn first_ns(&self) -> Option<u64> {
+        [
+            self.state.first_ns(),
+            self.setpoint.first_ns(),
+            self.command.first_ns(),
+            self.feedback.first_ns(),
+            self.truth.first_ns(),
+            self.pending_events.first().map(|e| e.timestamp_ns),
+            self.pending_operator.first().map(|o| o.timestamp_ns),
+        ]
+        .into_iter()
+        .chain(self.health.iter().map(ScalarStream::first_ns))
+        .flatten()
+        .min()
+    }
+
+    /// Sends everything drained since the last call to the recording.
+    pub fn send(&mut self) -> Result<(), LoggerError> {
+        if self.t0.is_none() {
+            self.t0 = self.first_ns();
+        }
+        let Some(t0) = self.t0 else {
+            return Ok(());
+        };
+        self.send_scene(t0)?;
+        self.send_events(t0)?;
+        let rec = &self.rec;
+        self.state.send(rec, t0)?;
+        self.setpoint.send(rec, t0)?;
+        self.command.send(rec, t0)?;
+        self.feedback.send(rec, t0)?;
+        self.truth.send(rec, t0)?;
+        for h in &mut self.health {
+            h.send(rec, t0)?;
+        }
+        Ok(())
+    }
+
+    /// Pose, arms and trajectory from the pending truth samples (before they are sent).
+    fn send_scene(&mut self, t0: u64) -> Result<(), LoggerError> {
+        let truth = &self.truth.pending;
+        let Some(last) = truth.last() else {
+            return Ok(());
+        };
+        let rec = &self.rec;
+        let (time, seq) = time_columns(truth, t0);
+        let pose = rerun::Transform3D::update_fields()
+            .with_many_translation(truth.iter().map(|t| t.position_m.map(|v| v as f32)))
+            .with_many_quaternion(
+                truth
+                    .iter()
+                    .map(|t| rerun::Quaternion::from_xyzw(quaternion_zyx(t.attitude_rad))),
+            )
+            .columns_of_unit_batches()
+            .map_err(LoggerError::rec)?;
+        rec.send_columns("world/vehicle", [time, seq], pose)
+            .map_err(LoggerError::rec)?;
+
+        for t in truth {
+            if self
+                .last_trajectory_ns
+                .is_none_or(|l| t.timestamp_ns >= l + TRAJECTORY_STEP_NS)
+            {
+                self.last_trajectory_ns = Some(t.timestamp_ns);
+                self.trajectory.push(t.position_m.map(|v| v as f32));
+            }
+        }
+        rec.set_duration_secs("time", since(last.timestamp_ns, t0) as f64 / 1e9);
+        rec.set_time_sequence("sequence", i64::try_from(last.sequence).unwrap_or(i64::MAX));
+        rec.log(
+            "world/vehicle/arms",
+            &rerun::LineStrips3D::new(arm_strips(last.arm_m))
+                .with_radii([0.015])
+                .with_colors([
+                    rerun::Color::from_rgb(230, 60, 60),
+                    rerun::Color::from_rgb(60, 200, 60),
+                    rerun::Color::from_rgb(60, 120, 230),
+                    rerun::Color::from_rgb(230, 200, 60),
+                ])
+                .with_labels(["M1", "M2", "M3", "M4"]),
+        )
+        .map_err(LoggerError::rec)?;
+        if self.trajectory.len() >= 2 {
+            rec.log(
+                "world/trajectory",
+                &rerun::LineStrips3D::new([self.trajectory.clone()])
+                    .with_colors([rerun::Color::from_rgb(40, 160, 250)]),
+            )
+            .map_err(LoggerError::rec)?;
+        }
+        Ok(())
+    }
+
+    fn send_events(&mut self, t0: u64) -> Result<(), LoggerError> {
+        let rec = &self.rec;
+        for e in self.pending_events.drain(..) {
+            rec.set_duration_secs("time", since(e.timestamp_ns, t0) as f64 / 1e9);
+            rec.set_time_sequence("sequence", i64::try_from(e.sequence).unwrap_or(i64::MAX));
+            let level = match e.event_level() {
+                EventLevel::Debug => rerun::TextLogLevel::DEBUG,
+                EventLevel::Info => rerun::TextLogLevel::INFO,
+                EventLevel::Warn => rerun::TextLogLevel::WARN,
+                EventLevel::Error => rerun::TextLogLevel::ERROR,
+            };
+            let text = format!("[{}] {} (code {})", e.node_id(), e.message(), e.code);
+            rec.log("events", &rerun::TextLog::new(text).with_level(level))
+                .map_err(LoggerError::rec)?;
+        }
+        for o in self.pending_operator.drain(..) {
+            rec.set_duration_secs("time", since(o.timestamp_ns, t0) as f64 / 1e9);
+            rec.set_time_sequence("sequence", i64::try_from(o.sequence).unwrap_or(i64::MAX));
+            let what = match o.command {
+                operator_code::ARM => "arm".to_string(),
+                operator_code::DISARM => "disarm".to_string(),
+                c => format!("command {c}"),
+            };
+            rec.log(
+                "events",
+                &rerun::TextLog::new(format!("[operator] {what}"))
+                    .with_level(rerun::TextLogLevel::INFO),
+            )
+            .map_err(LoggerError::rec)?;
+        }
+        Ok(())
+    }
+
+    /// Flushes the recording to its sinks (the file, the viewer), waiting at most `timeout`.
+    pub fn flush(&self, timeout: Duration) -> Result<(), LoggerError> {
+        self.rec
+            .flush_with_timeout(timeout)
+            .map_err(LoggerError::rec)
+    }
+
+    /// Received and lost counts so far, per stream.
+    pub fn counts(&self) -> Vec<StreamCount> {
+        let mut v = vec![
+            self.state.count(),
+            self.setpoint.count(),
+            self.command.count(),
+            self.feedback.count(),
+            self.truth.count(),
+        ];
+        v.extend(self.health.iter().map(ScalarStream::count));
+        for (name, st) in [
+            (Stream::Events.name(), self.events.stats()),
+            (Stream::Operator.name(), self.operator.stats()),
+        ] {
+            v.push(StreamCount {
+                stream: name,
+                received: st.received,
+                lost: st.lost,
+            });
+        }
+        v
+    }
+
+    /// The `.rrd` file written.
+    pub fn rrd(&self) -> &std::path::Path {
+        &self.rrd
+    }
+}
+
+fn open_recording(opts: &LoggerOptions) -> Result<RecordingStream, LoggerError> {
+    if let Some(parent) = opts.rrd.parent()
+        && !parent.as_os_str().is_empty()
+    {
+        std::fs::create_dir_all(parent)
+            .map_err(|e| LoggerError::Recording(format!("creating {}: {e}", parent.display())))?;
+    }
+    let file = FileSink::new(&opts.rrd)
+        .map_err(|e| LoggerError::Recording(format!("{}: {e}", opts.rrd.display())))?;
+    let builder = RecordingStreamBuilder::new(APP_ID).recording_name(opts.prefix.clone());
+    match &opts.connect {
+        None => builder.set_sinks((file,)).map_err(LoggerError::rec),
+        Some(url) => {
+            let uri = match url.parse::<RedapUri>() {
+                Ok(RedapUri::Proxy(uri)) => uri,
+                Ok(_) => {
+                    return Err(LoggerError::BadUrl {
+                        url: url.clone(),
+                        why: "not a proxy URL".into(),
+                    });
+                }
+                Err(e) => {
+                    return Err(LoggerError::BadUrl {
+                        url: url.clone(),
+                        why: e.to_string(),
+                    });
+                }
+            };
+            builder
+                .set_sinks((file, GrpcSink::new(uri)))
+                .map_err(LoggerError::rec)
+        }
+    }
+}
+
+/// Runs the logger until `stop` is set: drains every tick, sends every batch, flushes every
+/// flush period; on stop, drains and sends once more, flushes and returns the report.
+/// `on_ready` is called once the subscribers are connected and the recording is open.
+pub fn run(
+    opts: &LoggerOptions,
+    stop: Arc<AtomicBool>,
+    on_ready: impl FnOnce(),
+) -> Result<LoggerReport, LoggerError> {
+    let mut logger = Logger::new(opts)?;
+    on_ready();
+    let t_start = Instant::now();
+    let mut busy = Duration::ZERO;
+    let mut last_batch = Instant::now();
+    let mut last_flush = Instant::now();
+    let mut next_tick = Instant::now();
+    loop {
+        let stopping = stop.load(Ordering::SeqCst);
+        let t = Instant::now();
+        logger.drain()?;
+        if stopping || last_batch.elapsed() >= opts.batch {
+            logger.send()?;
+            last_batch = Instant::now();
+        }
+        if !stopping && last_flush.elapsed() >= opts.flush {
+            // A viewer that is gone must not stop the file: report and go on.
+            if let Err(e) = logger.flush(Duration::from_secs(2)) {
+                eprintln!("valhil-logger: flush: {e}");
+            }
+            last_flush = Instant::now();
+        }
+        busy += t.elapsed();
+        if stopping {
+            break;
+        }
+        next_tick += opts.tick;
+        let now = Instant::now();
+        if next_tick > now {
+            std::thread::sleep(next_tick - now);
+        } else {
+            next_tick = now;
+        }
+    }
+    if let Err(e) = logger.flush(Duration::from_secs(10)) {
+        eprintln!("valhil-logger: final flush: {e}");
+    }
+    let streams = logger.counts();
+    let samples = streams.iter().map(|s| s.received).sum();
+    let lost = streams.iter().map(|s| s.lost).sum();
+    let busy_s = busy.as_secs_f64();
+    let report = LoggerReport {
+        rrd: logger.rrd().to_path_buf(),
+        samples,
+        lost,
+        streams,
+        elapsed_s: t_start.elapsed().as_secs_f64(),
+        busy_s,
+        throughput_samples_per_busy_s: if busy_s > 0.0 {
+            samples as f64 / busy_s
+        } else {
+            0.0
+        },
+    };
+    // Dropping the recording finishes the file (footer) before the report is printed.
+    drop(logger);
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quaternion_of_zero_is_identity() {
+        assert_eq!(quaternion_zyx([0.0; 3]), [0.0, 0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn quaternion_rotates_like_zyx() {
+        // Roll then pitch then yaw: rotate x by R = Rz Ry Rx and compare with the matrix.
+        let (r, p, y) = (0.3f64, -0.2f64, 1.1f64);
+        let [qx, qy, qz, qw] = quaternion_zyx([r, p, y]).map(f64::from);
+        // First column of the rotation matrix from the quaternion.
+        let c0 = [
+            1.0 - 2.0 * (qy * qy + qz * qz),
+            2.0 * (qx * qy + qz * qw),
+            2.0 * (qx * qz - qy * qw),
+        ];
+        // First column of Rz(y) Ry(p) Rx(r).
+        let m0 = [y.cos() * p.cos(), y.sin() * p.cos(), -p.sin()];
+        for i in 0..3 {
+            assert!((c0[i] - m0[i]).abs() < 1e-5, "{c0:?} vs {m0:?}");
+        }
+    }
+
+    #[test]
+    fn since_is_signed() {
+        assert_eq!(since(5, 10), -5);
+        assert_eq!(since(10, 5), 5);
+        assert_eq!(since(u64::MAX, 0), i64::MAX);
+    }
+
+    #[test]
+    fn bad_url_is_refused() {
+        let prefix = format!("unit-logger-url-{}", std::process::id());
+        let dir = std::env::temp_dir().join(&prefix);
+        let mut opts = LoggerOptions::new(&prefix, dir.join("x.rrd"));
+        opts.connect = Some("http://nope".into());
+        let e = open_recording(&opts).err().map(|e| e.to_string());
+        assert!(e.is_some_and(|e| e.contains("--connect")));
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}

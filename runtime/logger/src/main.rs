@@ -1,0 +1,75 @@
+//! `valhil-logger`: records every stream of a valhil run to a Rerun `.rrd` file (and a live
+//! viewer with `--connect`). `valhil run` starts it; see the crate docs of `valhil_logger`.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use valhil_logger::{LoggerOptions, run};
+use valhil_runtime::config::Config;
+
+/// Record a valhil run into Rerun.
+#[derive(Debug, Parser)]
+#[command(name = "valhil-logger", version)]
+struct Args {
+    /// Run prefix of the services to record (`valhil/<prefix>/<stream>`).
+    #[arg(long)]
+    prefix: String,
+    /// The .rrd file to write [default: runs/<UTC timestamp>-<airframe>.rrd].
+    #[arg(long)]
+    rrd: Option<PathBuf>,
+    /// Also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    #[arg(long)]
+    connect: Option<String>,
+    /// The run's config (for the airframe and the path's waypoints) [default: built-in].
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Print `ready` on stdout once subscribed (for the supervisor).
+    #[arg(long)]
+    ready: bool,
+    /// Print the report as JSON on stdout at exit.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    let cfg = match &args.config {
+        Some(p) => Config::load(p).with_context(|| format!("reading config {}", p.display()))?,
+        None => Config::from_toml_str(valhil_runtime::run::SIM_TOML, "deploy/sim.toml")?,
+    };
+    let rrd = args.rrd.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(format!(
+            "{}-{}.rrd",
+            valhil_runtime::run::utc_stamp(),
+            cfg.run.airframe.name()
+        ))
+    });
+    let mut opts = LoggerOptions::new(&args.prefix, rrd);
+    opts.connect = args.connect.clone();
+    opts.waypoints_m = cfg.mission.waypoints_m.clone();
+    opts.altitude_m = cfg.mission.altitude_m;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+        .context("installing the SIGINT/SIGTERM handler")?;
+
+    let ready = args.ready;
+    let report = run(&opts, stop, || {
+        if ready {
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "ready");
+            let _ = out.flush();
+        }
+    })
+    .with_context(|| format!("logging run `{}`", args.prefix))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    eprintln!("{}", report.render());
+    Ok(())
+}

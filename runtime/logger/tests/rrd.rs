@@ -1,0 +1,387 @@
+//! The logger end to end: as its own process against samples published here, and inside a
+//! short `valhil run`; the `.rrd` it writes is checked with rerun-sdk's own tools
+//! (`rerun rrd verify`, `rerun rrd stats`, and a dataframe query in Python).
+//!
+//! Needs the rerun-sdk 0.36.3 CLI: `$VALHIL_RERUN`, or `rerun` next to `$VALHIL_PYTHON`
+//! (tests/run.sh installs tests/requirements.txt into that venv).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc::Receiver;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use valhil_runtime::samples::{
+    Event, EventLevel, NodeId, PlantTruth, Sample, StateEstimate, event_code,
+};
+use valhil_runtime::services::{ServiceSet, Stream};
+
+/// One run at a time: each is a handful of real-time processes on a small machine.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+const INSTALL: &str = "python3 -m venv /tmp/rr && /tmp/rr/bin/pip install rerun-sdk==0.36.3, then set VALHIL_RERUN=/tmp/rr/bin/rerun (tests/run.sh does this for its venv)";
+
+/// The rerun CLI of rerun-sdk 0.36.3.
+fn rerun_cli() -> PathBuf {
+    let candidate = std::env::var_os("VALHIL_RERUN")
+        .map(PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("VALHIL_PYTHON")
+                .map(|p| PathBuf::from(p).with_file_name("rerun"))
+                .filter(|p| p.exists())
+        });
+    let Some(cli) = candidate else {
+        panic!("no rerun CLI: neither VALHIL_RERUN nor a `rerun` next to VALHIL_PYTHON; {INSTALL}");
+    };
+    let out = Command::new(&cli)
+        .arg("--version")
+        .output()
+        .unwrap_or_else(|e| panic!("running {} --version: {e}; {INSTALL}", cli.display()));
+    let version = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        version.contains(" 0.36.3 "),
+        "{} is not rerun 0.36.3 ({version}); {INSTALL}",
+        cli.display()
+    );
+    cli
+}
+
+/// The Python of the rerun CLI's venv (for the dataframe check).
+fn rerun_python(cli: &Path) -> PathBuf {
+    let p = cli.with_file_name("python");
+    assert!(p.exists(), "no python next to {}; {INSTALL}", cli.display());
+    p
+}
+
+fn logger_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_valhil-logger"))
+}
+
+fn valhil_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("VALHIL_BIN") {
+        return PathBuf::from(p);
+    }
+    let bin = logger_bin().with_file_name("valhil");
+    assert!(
+        bin.exists(),
+        "{} not found: build it with `cargo build --bin valhil` (cargo test --workspace does) or set VALHIL_BIN",
+        bin.display()
+    );
+    bin
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("valhil-logger-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+fn rerun(cli: &Path, args: &[&str], rrd: &Path) -> Output {
+    let out = Command::new(cli)
+        .args(args)
+        .arg(rrd)
+        .env("RERUN_ANALYTICS", "0")
+        .output()
+        .unwrap_or_else(|e| panic!("running {} {args:?}: {e}", cli.display()));
+    assert!(
+        out.status.success(),
+        "rerun {args:?} {} failed: {}{}",
+        rrd.display(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Rows per entity in the file, and the rows a dataframe query returns for `entities`.
+fn dataframe(cli: &Path, rrd: &Path, entities: &[&str]) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/check_rrd.py");
+    let out = Command::new(rerun_python(cli))
+        .arg(script)
+        .arg(rrd)
+        .args(entities)
+        .output()
+        .expect("running check_rrd.py");
+    assert!(
+        out.status.success(),
+        "check_rrd.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("check_rrd.py prints JSON")
+}
+
+/// A logger process with its stdout lines.
+struct LoggerProc {
+    child: Child,
+    lines: Receiver<String>,
+}
+
+fn spawn_logger(prefix: &str, rrd: &Path) -> LoggerProc {
+    let mut child = Command::new(logger_bin())
+        .args(["--prefix", prefix, "--ready", "--json", "--rrd"])
+        .arg(rrd)
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("spawn valhil-logger");
+    let stdout = child.stdout.take().expect("stdout");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for l in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(l).is_err() {
+                break;
+            }
+        }
+    });
+    let first = rx.recv_timeout(Duration::from_secs(60));
+    assert_eq!(first.as_deref(), Ok("ready"), "the logger reports ready");
+    LoggerProc { child, lines: rx }
+}
+
+fn signal(child: &Child, sig: i32) {
+    let pid = i32::try_from(child.id()).expect("pid");
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "kill {pid} {sig}");
+}
+
+/// SIGTERM and the logger's JSON report.
+fn stop(mut l: LoggerProc) -> Value {
+    signal(&l.child, libc::SIGTERM);
+    let status = l.child.wait().expect("wait for the logger");
+    assert!(
+        status.success(),
+        "the logger exits cleanly on SIGTERM: {status}"
+    );
+    let line = l
+        .lines
+        .recv_timeout(Duration::from_secs(10))
+        .expect("a report line");
+    serde_json::from_str(&line).unwrap_or_else(|e| panic!("report {line:?}: {e}"))
+}
+
+fn stream_count(report: &Value, stream: &str) -> (u64, u64) {
+    let s = report["streams"]
+        .as_array()
+        .and_then(|v| v.iter().find(|s| s["stream"] == stream))
+        .unwrap_or_else(|| panic!("{stream} in {report}"));
+    (
+        s["received"].as_u64().unwrap_or(u64::MAX),
+        s["lost"].as_u64().unwrap_or(u64::MAX),
+    )
+}
+
+/// Every published sample is logged, gaps are counted as lost, SIGTERM drains what is
+/// queued before exit, and the file reads back with the exact row counts.
+#[test]
+fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("exact");
+    let prefix = format!("logexact{}", std::process::id());
+    let rrd = dir.join("exact.rrd");
+    let logger = spawn_logger(&prefix, &rrd);
+
+    let services = ServiceSet::builder()
+        .prefix(&prefix)
+        .node_name("logger-test")
+        .build()
+        .expect("services");
+    let mut state = services
+        .publisher::<StateEstimate>(Stream::State)
+        .expect("state publisher");
+    let mut truth = services
+        .publisher::<PlantTruth>(Stream::Truth)
+        .expect("truth publisher");
+    let mut events = services
+        .publisher::<Event>(Stream::Events)
+        .expect("events publisher");
+    events
+        .publish_stamped(Event::new(
+            EventLevel::Warn,
+            event_code::FAULT,
+            NodeId::Control,
+            "test warning",
+        ))
+        .expect("event");
+    // 400 samples fit in the logger's 512-sample buffers: none may be lost, however late it
+    // drains.
+    for i in 0..400 {
+        state
+            .publish_stamped(StateEstimate {
+                position_m: [f64::from(i), 0.0, 1.0],
+                ..Default::default()
+            })
+            .expect("state");
+        truth
+            .publish_stamped(PlantTruth {
+                position_m: [f64::from(i) * 0.01, 0.0, 1.0],
+                arm_m: [0.2; 4],
+                ..Default::default()
+            })
+            .expect("truth");
+    }
+    // Then a gap of 100 sequence numbers: counted as lost.
+    let mut late = StateEstimate::default();
+    late.stamp(500, valhil_runtime::samples::now_ns());
+    state.publish(&late).expect("state after the gap");
+
+    let report = stop(logger);
+    assert_eq!(stream_count(&report, "state"), (401, 100), "{report}");
+    assert_eq!(stream_count(&report, "truth"), (400, 0), "{report}");
+    assert_eq!(stream_count(&report, "events"), (1, 0), "{report}");
+    assert_eq!(report["lost"], 100, "{report}");
+
+    rerun(&cli, &["rrd", "verify"], &rrd);
+    let doc = dataframe(
+        &cli,
+        &rrd,
+        &["vehicle/state/position_m/x", "vehicle/truth/arm_m/4"],
+    );
+    assert_eq!(doc["queried"]["vehicle/state/position_m/x"], 401, "{doc}");
+    assert_eq!(doc["queried"]["vehicle/truth/arm_m/4"], 400, "{doc}");
+    assert_eq!(doc["rows"]["world/vehicle"], 400, "{doc}");
+    assert_eq!(doc["rows"]["events"], 1, "{doc}");
+    assert!(
+        doc["rows"]["world/vehicle/arms"].as_u64() >= Some(1),
+        "{doc}"
+    );
+    assert!(
+        doc["static"]
+            .as_array()
+            .is_some_and(|s| s.iter().any(|e| e == "world")),
+        "{doc}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The file is written as the run goes: a logger killed with SIGKILL leaves a file that
+/// rerun reads, with what was flushed before the kill.
+#[test]
+fn killed_logger_leaves_a_readable_rrd() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("kill");
+    let prefix = format!("logkill{}", std::process::id());
+    let rrd = dir.join("killed.rrd");
+    let logger = spawn_logger(&prefix, &rrd);
+    let services = ServiceSet::builder()
+        .prefix(&prefix)
+        .node_name("logger-test")
+        .build()
+        .expect("services");
+    let mut state = services
+        .publisher::<StateEstimate>(Stream::State)
+        .expect("state publisher");
+    for _ in 0..200 {
+        state
+            .publish_stamped(StateEstimate::default())
+            .expect("state");
+    }
+    // Wait until the periodic flush has put the samples in the file (the scalar chunks
+    // make it grow well past the header and the static scene).
+    let empty = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0) < empty + 4096 {
+        assert!(Instant::now() < deadline, "the logger never flushed");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut child = logger.child;
+    signal(&child, libc::SIGKILL);
+    let _ = child.wait();
+
+    rerun(&cli, &["rrd", "verify"], &rrd);
+    let doc = dataframe(&cli, &rrd, &["vehicle/state/position_m/x"]);
+    assert!(
+        doc["queried"]["vehicle/state/position_m/x"].as_u64() > Some(0),
+        "{doc}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `valhil run` starts the logger, stops it last, and names the recording in its summary;
+/// the recording holds every stream.
+#[test]
+fn valhil_run_records_every_stream() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("run");
+    let rrd = dir.join("run.rrd");
+    let out = Command::new(valhil_bin())
+        .args([
+            "run",
+            "--duration",
+            "8",
+            "--payload-kg",
+            "0",
+            "--json",
+            "--rrd",
+        ])
+        .arg(&rrd)
+        .current_dir(&dir)
+        .output()
+        .expect("spawn valhil run");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "valhil run failed: {stderr}");
+    let summary: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"));
+    assert_eq!(
+        summary["rrd"].as_str().map(PathBuf::from),
+        Some(rrd.clone()),
+        "{summary}"
+    );
+    assert!(
+        summary["logger_samples"].as_u64() > Some(10_000),
+        "{summary}"
+    );
+    assert_eq!(summary["logger_lost_samples"], 0, "{summary}");
+
+    rerun(&cli, &["rrd", "verify"], &rrd);
+    let stats = rerun(&cli, &["rrd", "stats"], &rrd);
+    let stats = String::from_utf8_lossy(&stats.stdout).to_string()
+        + &String::from_utf8_lossy(&stats.stderr);
+    println!("rerun rrd stats:\n{stats}");
+    assert!(stats.to_lowercase().contains("chunk"), "{stats}");
+
+    let entities = [
+        "vehicle/state/position_m/x",
+        "vehicle/setpoint/position_m/x",
+        "vehicle/command/rotor_speed_rad_s/m1",
+        "vehicle/command/arm_m/1",
+        "vehicle/feedback/esc/1/rpm",
+        "vehicle/truth/position_m/z",
+        "health/control/jitter_p99_us",
+        "health/plant/rate_hz",
+    ];
+    let doc = dataframe(&cli, &rrd, &entities);
+    println!("rows: {doc}");
+    for e in entities {
+        assert!(doc["queried"][e].as_u64() > Some(0), "{e}: {doc}");
+    }
+    // The 1 kHz plant over about 8 s.
+    assert!(
+        doc["queried"]["vehicle/truth/position_m/z"].as_u64() > Some(4000),
+        "{doc}"
+    );
+    for e in [
+        "events",
+        "world/vehicle",
+        "world/vehicle/arms",
+        "world/trajectory",
+    ] {
+        assert!(doc["rows"][e].as_u64() > Some(0), "{e}: {doc}");
+    }
+    for e in ["world", "world/path", "world/path/waypoints"] {
+        assert!(
+            doc["static"]
+                .as_array()
+                .is_some_and(|s| s.iter().any(|x| x == e)),
+            "static {e}: {doc}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
