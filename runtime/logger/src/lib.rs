@@ -7,7 +7,7 @@
 //! The logger is *not* real time and never blocks a loop: it only reads the run's iceoryx2
 //! services (`valhil/<prefix>/<stream>`), draining every subscriber each tick (50 Hz by
 //! default) and sending what it gathered in columns ([`rerun::RecordingStream::send_columns`])
-//! every batch (200 ms by default), one chunk per scalar per batch, so 1 kHz streams stay
+//! every batch (1 s by default), one chunk per scalar per batch, so 1 kHz streams stay
 //! cheap. Samples a full subscriber buffer overwrote are counted ([`LoggerReport::lost`]).
 //!
 //! What is logged (see [`schema`] for every scalar path):
@@ -106,7 +106,7 @@ pub struct LoggerOptions {
 }
 
 impl LoggerOptions {
-    /// Options with the default timing (drain at 50 Hz, batch every 200 ms, flush every 1 s).
+    /// Options with the default timing (drain at 50 Hz, batch every 1 s, flush every 1 s).
     pub fn new(prefix: impl Into<String>, rrd: impl Into<PathBuf>) -> Self {
         Self {
             prefix: prefix.into(),
@@ -115,7 +115,7 @@ impl LoggerOptions {
             waypoints_m: Vec::new(),
             altitude_m: 0.0,
             tick: Duration::from_millis(20),
-            batch: Duration::from_millis(200),
+            batch: Duration::from_secs(1),
             flush: Duration::from_secs(1),
         }
     }
@@ -205,7 +205,8 @@ impl<T: Sample + Channels> ScalarStream<T> {
         self.pending.first().map(Sample::timestamp_ns)
     }
 
-    /// Sends the pending samples, one `send_columns` per scalar path.
+    /// Sends the pending samples, one `send_columns` per scalar path, leaving out the
+    /// interior rows of runs of equal values ([`keep_rows`]).
     fn send(&mut self, rec: &RecordingStream, t0: u64) -> Result<(), LoggerError> {
         if self.pending.is_empty() {
             return Ok(());
@@ -217,13 +218,23 @@ impl<T: Sample + Channels> ScalarStream<T> {
         for s in &self.pending {
             s.values(&mut self.scratch);
         }
-        let (time, seq) = time_columns(&self.pending, t0);
+        let times: Vec<i64> = self
+            .pending
+            .iter()
+            .map(|s| since(s.timestamp_ns(), t0))
+            .collect();
+        let seqs: Vec<i64> = self.pending.iter().map(|s| seq_i64(s.sequence())).collect();
+        let mut column = Vec::with_capacity(rows);
         for (c, path) in self.paths.iter().enumerate() {
-            let column = (0..rows).map(|r| self.scratch[r * width + c]);
-            let scalars = rerun::Scalars::new(column)
+            column.clear();
+            column.extend((0..rows).map(|r| self.scratch[r * width + c]));
+            let keep = keep_rows(&column);
+            let time = TimeColumn::new_duration_nanos("time", keep.iter().map(|&r| times[r]));
+            let seq = TimeColumn::new_sequence("sequence", keep.iter().map(|&r| seqs[r]));
+            let scalars = rerun::Scalars::new(keep.iter().map(|&r| column[r]))
                 .columns_of_unit_batches()
                 .map_err(LoggerError::rec)?;
-            rec.send_columns(path.as_str(), [time.clone(), seq.clone()], scalars)
+            rec.send_columns(path.as_str(), [time, seq], scalars)
                 .map_err(LoggerError::rec)?;
         }
         self.pending.clear();
@@ -238,6 +249,32 @@ impl<T: Sample + Channels> ScalarStream<T> {
             lost: st.lost,
         }
     }
+}
+
+/// The rows of one batch of a scalar worth sending: the first and the last, and every row
+/// whose value differs from its predecessor's or its successor's. Only the interior of a run
+/// of equal values is left out, which a plot (a line through the points) draws the same, so
+/// flags, counters and constants cost two rows per batch instead of one per sample.
+///
+/// ```
+/// let v = [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 2.0, 2.0, 2.0];
+/// assert_eq!(valhil_logger::keep_rows(&v), vec![0, 3, 4, 5, 6, 8]);
+/// ```
+pub fn keep_rows(values: &[f64]) -> Vec<usize> {
+    let n = values.len();
+    (0..n)
+        .filter(|&r| {
+            r == 0
+                || r + 1 == n
+                || values[r].to_bits() != values[r - 1].to_bits()
+                || values[r].to_bits() != values[r + 1].to_bits()
+        })
+        .collect()
+}
+
+/// A producer's sequence number as a Rerun sequence index.
+fn seq_i64(seq: u64) -> i64 {
+    i64::try_from(seq).unwrap_or(i64::MAX)
 }
 
 /// Signed nanoseconds of `t` since `t0`.
@@ -259,7 +296,7 @@ fn time_columns<T: Sample>(samples: &[T], t0: u64) -> (TimeColumn, TimeColumn) {
         "sequence",
         samples
             .iter()
-            .map(|s| i64::try_from(s.sequence()).unwrap_or(i64::MAX))
+            .map(|s| seq_i64(s.sequence()))
             .collect::<Vec<_>>(),
     );
     (time, seq)
@@ -539,7 +576,7 @@ impl Logger {
             }
         }
         rec.set_duration_secs("time", since(last.timestamp_ns, t0) as f64 / 1e9);
-        rec.set_time_sequence("sequence", i64::try_from(last.sequence).unwrap_or(i64::MAX));
+        rec.set_time_sequence("sequence", seq_i64(last.sequence));
         rec.log(
             "world/vehicle/arms",
             &rerun::LineStrips3D::new(arm_strips(last.arm_m))
@@ -568,7 +605,7 @@ impl Logger {
         let rec = &self.rec;
         for e in self.pending_events.drain(..) {
             rec.set_duration_secs("time", since(e.timestamp_ns, t0) as f64 / 1e9);
-            rec.set_time_sequence("sequence", i64::try_from(e.sequence).unwrap_or(i64::MAX));
+            rec.set_time_sequence("sequence", seq_i64(e.sequence));
             let level = match e.event_level() {
                 EventLevel::Debug => rerun::TextLogLevel::DEBUG,
                 EventLevel::Info => rerun::TextLogLevel::INFO,
@@ -581,7 +618,7 @@ impl Logger {
         }
         for o in self.pending_operator.drain(..) {
             rec.set_duration_secs("time", since(o.timestamp_ns, t0) as f64 / 1e9);
-            rec.set_time_sequence("sequence", i64::try_from(o.sequence).unwrap_or(i64::MAX));
+            rec.set_time_sequence("sequence", seq_i64(o.sequence));
             let what = match o.command {
                 operator_code::ARM => "arm".to_string(),
                 operator_code::DISARM => "disarm".to_string(),

@@ -27,6 +27,10 @@ struct Args {
     /// The run's config (for the airframe and the path's waypoints) [default: built-in].
     #[arg(long, short)]
     config: Option<PathBuf>,
+    /// Send the gathered samples to Rerun this often (ms): longer batches make fewer, larger
+    /// chunks (a smaller file), shorter ones a livelier viewer.
+    #[arg(long, default_value_t = 1000)]
+    batch_ms: u64,
     /// Print `ready` on stdout once subscribed (for the supervisor).
     #[arg(long)]
     ready: bool,
@@ -52,6 +56,7 @@ fn main() -> Result<()> {
     opts.connect = args.connect.clone();
     opts.waypoints_m = cfg.mission.waypoints_m.clone();
     opts.altitude_m = cfg.mission.altitude_m;
+    opts.batch = std::time::Duration::from_millis(args.batch_ms.max(1));
 
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();

@@ -240,10 +240,19 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     let doc = dataframe(
         &cli,
         &rrd,
-        &["vehicle/state/position_m/x", "vehicle/truth/arm_m/4"],
+        &[
+            "vehicle/state/position_m/x",
+            "vehicle/truth/position_m/x",
+            "vehicle/truth/arm_m/4",
+        ],
     );
     assert_eq!(doc["queried"]["vehicle/state/position_m/x"], 401, "{doc}");
-    assert_eq!(doc["queried"]["vehicle/truth/arm_m/4"], 400, "{doc}");
+    assert_eq!(doc["queried"]["vehicle/truth/position_m/x"], 400, "{doc}");
+    // A constant: only the ends of each batch's run of equal values are stored.
+    let constant = doc["queried"]["vehicle/truth/arm_m/4"]
+        .as_u64()
+        .unwrap_or(0);
+    assert!((2..400).contains(&constant), "{doc}");
     assert_eq!(doc["rows"]["world/vehicle"], 400, "{doc}");
     assert_eq!(doc["rows"]["events"], 1, "{doc}");
     assert!(
