@@ -269,7 +269,7 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
 }
 
 /// The file is written as the run goes: a logger killed with SIGKILL leaves a file that
-/// rerun reads, with what was flushed before the kill.
+/// rerun reads, with what was flushed before the kill, and that `rerun rrd optimize` completes.
 #[test]
 fn killed_logger_leaves_a_readable_rrd() {
     let _one = serial();
@@ -303,12 +303,18 @@ fn killed_logger_leaves_a_readable_rrd() {
     signal(&child, libc::SIGKILL);
     let _ = child.wait();
 
-    rerun(&cli, &["rrd", "verify"], &rrd);
+    // Without the footer (written at a clean exit) `rerun rrd verify` refuses the file, but
+    // rerun reads it, and `rerun rrd optimize` turns it into a complete one.
+    rerun(&cli, &["rrd", "stats"], &rrd);
     let doc = dataframe(&cli, &rrd, &["vehicle/state/position_m/x"]);
     assert!(
         doc["queried"]["vehicle/state/position_m/x"].as_u64() > Some(0),
         "{doc}"
     );
+    let fixed = dir.join("fixed.rrd");
+    let out = rerun(&cli, &["rrd", "optimize"], &rrd);
+    std::fs::write(&fixed, &out.stdout).expect("writing the optimized file");
+    rerun(&cli, &["rrd", "verify"], &fixed);
     std::fs::remove_dir_all(&dir).ok();
 }
 
