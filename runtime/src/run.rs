@@ -4,6 +4,11 @@
 //! plant's Tic pty to the actuator node, watches the run through the iceoryx2 services (it
 //! reads, it never blocks a loop), restarts dead nodes when the config says so, and at the end
 //! stops every node with SIGTERM and prints the summary.
+//!
+//! Unless `[run] logger = false`, it first starts the Rerun logger (`valhil-logger`, found next
+//! to the `valhil` executable; a missing one is warned about, not fatal), waits until it has
+//! subscribed, and stops it last, so that it records the whole run; the summary names the
+//! `.rrd` file (`--rrd`, default `runs/<stamp>-<airframe>.rrd`) and the logger's counts.
 
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader, IsTerminal, Write};
@@ -356,6 +361,9 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             opts.connect.as_deref(),
         )
     } else {
+        if opts.rrd.is_some() || opts.connect.is_some() {
+            eprintln!("valhil run: warning: [run] logger = false, --rrd and --connect are ignored");
+        }
         None
     };
 
