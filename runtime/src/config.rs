@@ -181,6 +181,10 @@ pub struct RunConfig {
     pub restart_delay_s: f64,
     /// End the run when the simulated plant crashes.
     pub stop_on_crash: bool,
+    /// Record the run with `valhil-logger` (a Rerun `.rrd` file next to the run folder).
+    pub logger: bool,
+    /// Log the run's CAN traffic in candump format (a `.candump` file next to the run folder).
+    pub candump: bool,
     /// Loop rates.
     pub rates: RatesConfig,
     /// Tic boards.
@@ -213,6 +217,8 @@ impl Default for RunConfig {
             max_restarts: 3,
             restart_delay_s: 0.5,
             stop_on_crash: true,
+            logger: true,
+            candump: true,
             rates: RatesConfig::default(),
             tic: TicConfig::default(),
             esc: valhil_drivers::esc::EscDriverConfig::default(),

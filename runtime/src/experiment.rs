@@ -4,6 +4,9 @@
 //! - [`arm_selection`]: Table I ranges and a 0.35 rad attitude step for each dL.
 //! - [`payload_tracking`]: both airframes take off to the flight altitude and fly the path.
 //! - [`payload_sweep`]: the same over a mass range, on all cores.
+//!
+//! Each has a `…_recorded` form that also hands every flight to a
+//! [`FlightRecorder`](crate::flight_record::FlightRecorder) (`valhil experiment … --rrd`).
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -15,6 +18,7 @@ use valhil_controllers::mission::Phase;
 use valhil_plant::params::{Airframe, ArmGeometry};
 
 use crate::config::{Config, Criteria, controller_airframe, vehicle_constants};
+use crate::flight_record::{FlightId, FlightRecorder, FlightStep, NoRecorder, StepSampler};
 use crate::sim::{ClosedLoop, FlightResult, SimError, estimate, fly_mission, hovering_plant};
 
 /// The paper's Table II: (total mass kg, hover speed rad/s).
@@ -60,6 +64,14 @@ const HOVER_AVERAGE_S: f64 = 5.0;
 /// off from the ground, climbs to the flight altitude, holds it, and averages the rotor speed
 /// over the last 5 s.
 pub fn hover_table(cfg: &Config) -> Result<HoverTable, SimError> {
+    hover_table_recorded(cfg, &NoRecorder)
+}
+
+/// [`hover_table`], handing each closed-loop hover to `rec`.
+pub fn hover_table_recorded(
+    cfg: &Config,
+    rec: &dyn FlightRecorder,
+) -> Result<HoverTable, SimError> {
     let alt = cfg.mission.altitude_m;
     let mut rows = Vec::new();
     for (mass, paper) in PAPER_TABLE_II {
@@ -70,8 +82,17 @@ pub fn hover_table(cfg: &Config) -> Result<HoverTable, SimError> {
         let limit = c.mission.takeoff_timeout_s + 20.0;
         let mut settled_from: Option<f64> = None;
         let (mut sum, mut n) = (0.0, 0u64);
+        let mut sampler = StepSampler::new(rec);
         while sim.plant().time_s() < limit {
-            sim.step();
+            if sim.step() && sampler.due(sim.plant().time_s()) {
+                let v = sim.view();
+                sampler.push(FlightStep::new(
+                    v.plant,
+                    v.setpoint,
+                    v.control,
+                    Some(v.phase),
+                ));
+            }
             let t = sim.plant().time_s();
             if sim.mission().phase() != Phase::TakeOff && settled_from.is_none() {
                 settled_from = Some(t);
@@ -87,6 +108,7 @@ pub fn hover_table(cfg: &Config) -> Result<HoverTable, SimError> {
                 }
             }
         }
+        sampler.finish(rec, &FlightId::new("hover_table", Airframe::Val, mass));
         let hover = c.plant.hover_omega_rad_s();
         rows.push(HoverRow {
             mass_kg: mass,
@@ -214,6 +236,18 @@ pub fn attitude_step(
     step_rad: f64,
     duration_s: f64,
 ) -> Result<(Vec<f64>, Vec<f64>), SimError> {
+    let mut sampler = StepSampler::new(&NoRecorder);
+    attitude_step_sampled(cfg, airframe, axis, step_rad, duration_s, &mut sampler)
+}
+
+fn attitude_step_sampled(
+    cfg: &Config,
+    airframe: Airframe,
+    axis: usize,
+    step_rad: f64,
+    duration_s: f64,
+    sampler: &mut StepSampler,
+) -> Result<(Vec<f64>, Vec<f64>), SimError> {
     let alt = cfg.mission.altitude_m;
     let mut plant = hovering_plant(&cfg.plant, airframe, alt, cfg.sim.dt_s)?;
     let mut fc = FlightController::new(
@@ -228,6 +262,10 @@ pub fn attitude_step(
     let mut y = Vec::with_capacity(n);
     let every = cfg.sim.control_every.max(1) as usize;
     let mut demand = valhil_plant::ActuatorDemand::default();
+    let hold = valhil_controllers::cascade::Setpoint {
+        position_m: Vector3::new(0.0, 0.0, alt),
+        ..Default::default()
+    };
     for i in 0..n {
         if i % every == 0 {
             let out = fc.update_attitude(
@@ -241,6 +279,9 @@ pub fn attitude_step(
                 rotor_speed_rad_s: out.mix.rotor_speed_rad_s,
                 arm_m: out.mix.arm_m,
             };
+            if sampler.due(plant.time_s()) {
+                sampler.push(FlightStep::new(&plant, &hold, &out, None));
+            }
         }
         plant.step(&demand);
         t.push(plant.time_s());
@@ -255,6 +296,16 @@ pub fn arm_selection(
     cfg: &Config,
     step_rad: f64,
     duration_s: f64,
+) -> Result<ArmSelection, SimError> {
+    arm_selection_recorded(cfg, step_rad, duration_s, &NoRecorder)
+}
+
+/// [`arm_selection`], handing each attitude step to `rec` (variant `dl0.25/roll`, …).
+pub fn arm_selection_recorded(
+    cfg: &Config,
+    step_rad: f64,
+    duration_s: f64,
+    rec: &dyn FlightRecorder,
 ) -> Result<ArmSelection, SimError> {
     let mut ranges = Vec::new();
     let mut steps = Vec::new();
@@ -271,7 +322,16 @@ pub fn arm_selection(
         let mut c = cfg.clone();
         c.plant.arms = arms;
         for (axis, name) in ["roll", "pitch", "yaw"].into_iter().enumerate() {
-            let (t, y) = attitude_step(&c, Airframe::Val, axis, step_rad, duration_s)?;
+            let mut sampler = StepSampler::new(rec);
+            let (t, y) =
+                attitude_step_sampled(&c, Airframe::Val, axis, step_rad, duration_s, &mut sampler)?;
+            sampler.finish(
+                rec,
+                &FlightId {
+                    variant: format!("dl{dl:.2}/{name}"),
+                    ..FlightId::new("arm_selection", Airframe::Val, c.plant.mass_kg)
+                },
+            );
             let (rise_s, settling_s, overshoot_pct, ss_error_rad) = step_metrics(&t, &y, step_rad);
             steps.push(StepMetrics {
                 dl,
@@ -339,9 +399,17 @@ pub struct PayloadTracking {
 
 /// Both airframes take off to the flight altitude and fly the path at `cfg.plant.mass_kg`.
 pub fn payload_tracking(cfg: &Config) -> Result<PayloadTracking, SimError> {
+    payload_tracking_recorded(cfg, &NoRecorder)
+}
+
+/// [`payload_tracking`], handing both flights to `rec`.
+pub fn payload_tracking_recorded(
+    cfg: &Config,
+    rec: &dyn FlightRecorder,
+) -> Result<PayloadTracking, SimError> {
     let runs = Airframe::ALL
         .iter()
-        .map(|&a| fly_mission(cfg, a, |_| {}))
+        .map(|&a| fly_recorded(cfg, a, "payload_tracking", rec))
         .collect::<Result<Vec<_>, _>>()?;
     let path = cfg
         .mission
@@ -523,6 +591,28 @@ pub fn reserve_rule(cfg: &Config, reserve_frac: f64) -> ReserveRule {
     }
 }
 
+/// Flies the mission, handing the flight to `rec` as `experiment`.
+fn fly_recorded(
+    cfg: &Config,
+    airframe: Airframe,
+    experiment: &'static str,
+    rec: &dyn FlightRecorder,
+) -> Result<FlightResult, SimError> {
+    let mut sampler = StepSampler::new(rec);
+    let r = fly_mission(cfg, airframe, |v| {
+        if sampler.due(v.time_s) {
+            sampler.push(FlightStep::new(
+                v.plant,
+                v.setpoint,
+                v.control,
+                Some(v.phase),
+            ));
+        }
+    })?;
+    sampler.finish(rec, &FlightId::new(experiment, airframe, cfg.plant.mass_kg));
+    Ok(r)
+}
+
 /// Runs `payload_tracking` at every mass of `range`, for both airframes, on `threads` worker
 /// threads. `progress` is called after each flight with (done, total).
 pub fn payload_sweep(
@@ -530,6 +620,17 @@ pub fn payload_sweep(
     range: SweepRange,
     threads: usize,
     progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<PayloadSweep, SimError> {
+    payload_sweep_recorded(cfg, range, threads, progress, &NoRecorder)
+}
+
+/// [`payload_sweep`], handing every flight to `rec` (from the worker threads).
+pub fn payload_sweep_recorded(
+    cfg: &Config,
+    range: SweepRange,
+    threads: usize,
+    progress: &(dyn Fn(usize, usize) + Sync),
+    rec: &dyn FlightRecorder,
 ) -> Result<PayloadSweep, SimError> {
     let masses = range.masses();
     let jobs: Vec<(f64, Airframe)> = masses
@@ -539,7 +640,7 @@ pub fn payload_sweep(
     let rows = parallel_map(&jobs, threads, progress, |&(mass, airframe)| {
         let mut c = cfg.clone();
         c.plant.mass_kg = mass;
-        fly_mission(&c, airframe, |_| {})
+        fly_recorded(&c, airframe, "payload_sweep", rec)
     })?;
     let val = summary(&rows, Airframe::Val);
     let standard = summary(&rows, Airframe::Standard);

@@ -19,9 +19,13 @@
 
 pub mod bench;
 pub mod bench_ipc;
+pub mod bench_logger;
 pub mod bench_loop;
+pub mod canlog;
+pub mod cli;
 pub mod config;
 pub mod experiment;
+pub mod flight_record;
 pub mod nodes;
 pub mod rtloop;
 pub mod run;

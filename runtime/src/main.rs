@@ -1,13 +1,11 @@
 //! `valhil`: the command line of the valhil HIL runtime.
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use clap::{Args, Parser, Subcommand, ValueEnum};
-use serde::Serialize;
-use valhil_runtime::config::Config;
-use valhil_runtime::experiment::{self, SweepRange};
+use clap::{Parser, Subcommand, ValueEnum};
+use valhil_runtime::cli::{Common, ExperimentArgs, load_config, threads};
+use valhil_runtime::flight_record::NoRecorder;
 
 #[derive(Parser)]
 #[command(
@@ -63,6 +61,20 @@ enum Command {
         /// Print the summary as one JSON document on stdout.
         #[arg(long)]
         json: bool,
+        /// Where the logger writes the Rerun recording [default: runs/<stamp>-<airframe>.rrd].
+        #[arg(long)]
+        rrd: Option<PathBuf>,
+        /// Also stream the recording live to a Rerun viewer, e.g.
+        /// rerun+http://127.0.0.1:9876/proxy.
+        #[arg(long)]
+        connect: Option<String>,
+        /// Where the CAN traffic is logged in candump format [default:
+        /// runs/<stamp>-<airframe>.candump; `[run] candump = false` turns it off].
+        #[arg(long)]
+        candump: Option<PathBuf>,
+        /// Fly unrecorded: no valhil-logger, whatever `[run] logger` says.
+        #[arg(long, conflicts_with_all = ["rrd", "connect"])]
+        no_logger: bool,
     },
     /// Run one node of a HIL run (`valhil run` starts them; systemd units too).
     Node {
@@ -126,75 +138,10 @@ enum EmulateWhat {
     },
 }
 
-#[derive(Clone, Copy, ValueEnum, PartialEq, Eq)]
-enum ExperimentName {
-    /// Table II: mass against hover rotor speed (eq 13 and closed loop).
-    HoverTable,
-    /// Table I ranges and a 0.35 rad step in roll, pitch and yaw for each dL.
-    ArmSelection,
-    /// Both airframes take off and follow the path at one mass.
-    PayloadTracking,
-    /// Payload tracking over a mass range; the largest mass each airframe still tracks.
-    PayloadSweep,
-    /// Everything above.
-    All,
-}
-
 #[derive(Clone, Copy, ValueEnum)]
 enum EscLayoutArg {
     PerEsc,
     FourInOne,
-}
-
-#[derive(Args)]
-struct Common {
-    /// Configuration file (TOML); keys not given keep their defaults.
-    #[arg(long, short)]
-    config: Option<PathBuf>,
-    /// Print one JSON document on stdout instead of tables.
-    #[arg(long)]
-    json: bool,
-}
-
-#[derive(Args)]
-struct ExperimentArgs {
-    /// Which experiment.
-    name: ExperimentName,
-    #[command(flatten)]
-    common: Common,
-    /// Total mass for payload-tracking (kg) [default: 3.37].
-    #[arg(long)]
-    mass_kg: Option<f64>,
-    /// Total mass for arm-selection (kg) [default: the config's plant.mass_kg, 2.0].
-    #[arg(long)]
-    step_mass_kg: Option<f64>,
-    /// Attitude step for arm-selection (rad).
-    #[arg(long, default_value_t = 0.35)]
-    step_rad: f64,
-    /// Simulated time of each attitude step (s).
-    #[arg(long, default_value_t = 20.0)]
-    step_duration_s: f64,
-    /// Lightest mass of the sweep (kg).
-    #[arg(long, default_value_t = 2.0)]
-    sweep_from_kg: f64,
-    /// Heaviest mass of the sweep (kg).
-    #[arg(long, default_value_t = 3.6)]
-    sweep_to_kg: f64,
-    /// Mass step of the sweep (kg).
-    #[arg(long, default_value_t = 0.05)]
-    sweep_step_kg: f64,
-    /// Worker threads for the sweep [default: all cores].
-    #[arg(long)]
-    threads: Option<usize>,
-    /// Tracking criterion: largest RMS horizontal error (m) [default: criteria.max_rms_xy_m].
-    #[arg(long)]
-    max_rms_xy_m: Option<f64>,
-    /// Tracking criterion: largest horizontal error (m) [default: criteria.max_xy_m].
-    #[arg(long)]
-    max_xy_m: Option<f64>,
-    /// Tracking criterion: largest altitude deviation (m) [default: criteria.max_alt_dev_m].
-    #[arg(long)]
-    max_alt_dev_m: Option<f64>,
 }
 
 #[derive(Subcommand)]
@@ -231,6 +178,18 @@ enum BenchWhat {
         #[arg(long, default_value_t = 0)]
         fifo: u8,
     },
+    /// Control-loop wake jitter p99 of `valhil run` with the Rerun logger on against off, in
+    /// paired runs (ABBA order), and the logger's sustained throughput.
+    Logger {
+        #[command(flatten)]
+        common: Common,
+        /// Pairs of runs (one with the logger, one without).
+        #[arg(long, default_value_t = 3)]
+        pairs: usize,
+        /// Length of each run (s).
+        #[arg(long, default_value_t = 20.0)]
+        duration_s: f64,
+    },
     /// Closed-loop steps per second on one thread, and the default sweep's wall time.
     Sim {
         #[command(flatten)]
@@ -241,117 +200,27 @@ enum BenchWhat {
     },
 }
 
-fn load_config(path: &Option<PathBuf>) -> Result<Config> {
-    match path {
-        Some(p) => Config::load(p).with_context(|| format!("reading config {}", p.display())),
-        None => Ok(Config::default()),
+/// `valhil experiment`: in this process, or, to record it (`--rrd`, `--connect`), in
+/// `valhil-logger experiment`, which links Rerun and runs the very same code; `valhil` itself
+/// never links Rerun, since it is also the real-time nodes' binary.
+fn experiment_command(a: &ExperimentArgs) -> Result<()> {
+    if a.rrd.is_none() && a.connect.is_none() {
+        valhil_runtime::cli::run_experiment(a, &NoRecorder)?;
+        return Ok(());
     }
-}
-
-fn threads(arg: Option<usize>) -> usize {
-    arg.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-}
-
-#[derive(Serialize, Default)]
-struct AllOut {
-    #[serde(skip_serializing_if = "Option::is_none")]
-    hover_table: Option<experiment::HoverTable>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    arm_selection: Option<experiment::ArmSelection>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    payload_tracking: Option<experiment::PayloadTracking>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    payload_sweep: Option<experiment::PayloadSweep>,
-}
-
-fn run_experiment(a: &ExperimentArgs) -> Result<()> {
-    let mut cfg = load_config(&a.common.config)?;
-    if let Some(v) = a.max_rms_xy_m {
-        cfg.criteria.max_rms_xy_m = v;
-    }
-    if let Some(v) = a.max_xy_m {
-        cfg.criteria.max_xy_m = v;
-    }
-    if let Some(v) = a.max_alt_dev_m {
-        cfg.criteria.max_alt_dev_m = v;
-    }
-    cfg.validate()
-        .map_err(anyhow::Error::msg)
-        .context("command-line overrides")?;
-    let json = a.common.json;
-    let all = a.name == ExperimentName::All;
-    let mut out = AllOut::default();
-    let mut text = Vec::new();
-    if all || a.name == ExperimentName::HoverTable {
-        let r = experiment::hover_table(&cfg)?;
-        text.push(r.render());
-        out.hover_table = Some(r);
-    }
-    if all || a.name == ExperimentName::ArmSelection {
-        let mut c = cfg.clone();
-        if let Some(m) = a.step_mass_kg {
-            c.plant.mass_kg = m;
-        }
-        c.validate()
-            .map_err(anyhow::Error::msg)
-            .context("--step-mass-kg")?;
-        let r = experiment::arm_selection(&c, a.step_rad, a.step_duration_s)?;
-        text.push(r.render());
-        out.arm_selection = Some(r);
-    }
-    if all || a.name == ExperimentName::PayloadTracking {
-        let mut c = cfg.clone();
-        c.plant.mass_kg = a.mass_kg.unwrap_or(3.37);
-        c.validate()
-            .map_err(anyhow::Error::msg)
-            .context("--mass-kg")?;
-        let r = experiment::payload_tracking(&c)?;
-        text.push(r.render());
-        out.payload_tracking = Some(r);
-    }
-    if all || a.name == ExperimentName::PayloadSweep {
-        let range = SweepRange {
-            from_kg: a.sweep_from_kg,
-            to_kg: a.sweep_to_kg,
-            step_kg: a.sweep_step_kg,
-        };
-        anyhow::ensure!(
-            !range.masses().is_empty() && range.from_kg > 0.0,
-            "--sweep-from-kg {} / --sweep-to-kg {} / --sweep-step-kg {} give no masses",
-            range.from_kg,
-            range.to_kg,
-            range.step_kg
-        );
-        let total = 2 * range.masses().len();
-        let bar = if std::io::stderr().is_terminal() {
-            let b = indicatif::ProgressBar::new(total as u64);
-            b.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "sweep [{bar:40}] {pos}/{len} flights ({elapsed})",
-                )
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-            );
-            Some(b)
-        } else {
-            None
-        };
-        let progress = |done: usize, _total: usize| {
-            if let Some(b) = &bar {
-                b.set_position(done as u64);
-            }
-        };
-        let r = experiment::payload_sweep(&cfg, range, threads(a.threads), &progress)?;
-        if let Some(b) = &bar {
-            b.finish_and_clear();
-        }
-        text.push(r.render());
-        out.payload_sweep = Some(r);
-    }
-    if json {
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    } else {
-        println!("{}", text.join("\n"));
-    }
+    let exe = std::env::current_exe().context("finding this program's path")?;
+    let logger = exe.with_file_name("valhil-logger");
+    anyhow::ensure!(
+        logger.exists(),
+        "--rrd/--connect need {} (build it with `cargo build --release -p valhil-logger`)",
+        logger.display()
+    );
+    // Everything after `valhil`, starting with `experiment`, goes to the logger unchanged.
+    let status = std::process::Command::new(&logger)
+        .args(std::env::args_os().skip(1))
+        .status()
+        .with_context(|| format!("running {}", logger.display()))?;
+    anyhow::ensure!(status.success(), "{} failed ({status})", logger.display());
     Ok(())
 }
 
@@ -468,7 +337,7 @@ fn main() -> Result<()> {
     }
     let cli = Cli::parse();
     match cli.command {
-        Command::Experiment(a) => run_experiment(&a),
+        Command::Experiment(a) => experiment_command(&a),
         Command::Emulate { what } => match what {
             EmulateWhat::Tic { devices } => emulate_tic(devices),
             EmulateWhat::Esc { bus, layout } => emulate_esc(&bus, layout),
@@ -499,6 +368,24 @@ fn main() -> Result<()> {
                     opts.rt.sched_fifo_priority = Some(fifo);
                 }
                 let r = valhil_runtime::bench_loop::bench_loop(rate_hz, duration_s, &opts)?;
+                if common.json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    print!("{}", r.render());
+                }
+                Ok(())
+            }
+            BenchWhat::Logger {
+                common,
+                pairs,
+                duration_s,
+            } => {
+                let exe = std::env::current_exe().context("finding this program's path")?;
+                let dir = std::env::temp_dir()
+                    .join(format!("valhil-bench-logger-{}", std::process::id()));
+                let r = valhil_runtime::bench_logger::bench_logger(&exe, &dir, pairs, duration_s);
+                let _ = std::fs::remove_dir_all(&dir);
+                let r = r?;
                 if common.json {
                     println!("{}", serde_json::to_string_pretty(&r)?);
                 } else {
@@ -555,6 +442,10 @@ fn main() -> Result<()> {
             payload_kg,
             bus,
             json,
+            rrd,
+            connect,
+            candump,
+            no_logger,
         } => {
             let opts = valhil_runtime::run::RunOptions {
                 config,
@@ -563,6 +454,10 @@ fn main() -> Result<()> {
                 payload_kg,
                 bus,
                 live: !json,
+                rrd,
+                connect,
+                candump,
+                no_logger,
             };
             let summary = valhil_runtime::run::run(&opts, stop_flag()?)?;
             if json {
@@ -606,7 +501,7 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::Config => {
-            print!("{}", Config::default_toml());
+            print!("{}", valhil_runtime::config::Config::default_toml());
             Ok(())
         }
     }

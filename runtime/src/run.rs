@@ -4,6 +4,11 @@
 //! plant's Tic pty to the actuator node, watches the run through the iceoryx2 services (it
 //! reads, it never blocks a loop), restarts dead nodes when the config says so, and at the end
 //! stops every node with SIGTERM and prints the summary.
+//!
+//! Unless `[run] logger = false`, it first starts the Rerun logger (`valhil-logger`, found next
+//! to the `valhil` executable; a missing one is warned about, not fatal), waits until it has
+//! subscribed, and stops it last, so that it records the whole run; the summary names the
+//! `.rrd` file (`--rrd`, default `runs/<stamp>-<airframe>.rrd`) and the logger's counts.
 
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader, IsTerminal, Write};
@@ -18,6 +23,8 @@ use nalgebra::Vector3;
 use serde::Serialize;
 use valhil_controllers::mission::Phase;
 use valhil_drivers::can::{BusOptions, open_bus};
+
+use crate::canlog::{CanWatcher, candump_iface};
 use valhil_plant::params::Airframe;
 
 use crate::config::{Config, RestartPolicy};
@@ -47,6 +54,14 @@ pub struct RunOptions {
     pub bus: Option<String>,
     /// Print a live status line when stderr is a terminal.
     pub live: bool,
+    /// Where the logger writes the run's Rerun recording [default: `runs/<stamp>-<airframe>.rrd`].
+    pub rrd: Option<PathBuf>,
+    /// Also stream the recording to a Rerun viewer at this URL.
+    pub connect: Option<String>,
+    /// Where the CAN traffic is logged in candump format [default: `runs/<stamp>-<airframe>.candump`].
+    pub candump: Option<PathBuf>,
+    /// Do not start the logger, whatever `[run] logger` says.
+    pub no_logger: bool,
 }
 
 /// Loop figures of one node in the summary.
@@ -105,12 +120,29 @@ pub struct RunSummary {
     pub can_bus_load_pct: f64,
     /// Frames seen on the bus.
     pub can_frames: u64,
+    /// Frames the supervisor's bus participant lost (receive buffer overruns).
+    pub can_overruns: u64,
+    /// The run's CAN traffic in candump log format (`[run] candump`), replayable with canplayer.
+    pub candump: Option<PathBuf>,
+    /// Lines written to the candump log.
+    pub candump_lines: u64,
     /// Samples the supervisor's subscriptions lost.
     pub lost_samples: u64,
     /// End-to-end latency from state sample to command (median, µs).
     pub state_to_command_median_us: f64,
     /// The run folder (config, logs).
     pub run_dir: PathBuf,
+    /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`).
+    pub rrd: Option<PathBuf>,
+    /// Samples the logger recorded, from its exit report.
+    pub logger_samples: Option<u64>,
+    /// Samples the logger lost (its subscribers' sequence gaps), from its exit report.
+    pub logger_lost_samples: Option<u64>,
+    /// Samples the logger logged per second of its busy (not sleeping) time: what it could
+    /// sustain.
+    pub logger_throughput_samples_per_busy_s: Option<f64>,
+    /// Share of the run the logger was busy (%).
+    pub logger_busy_pct: Option<f64>,
     /// Criteria used.
     pub criteria: crate::config::Criteria,
 }
@@ -195,6 +227,80 @@ fn spawn_node(
         .with_context(|| format!("spawning the {} node", name.name()))
 }
 
+/// The logger process (`valhil-logger`) and the lines it prints on stdout.
+struct LoggerProc {
+    child: Child,
+    lines: std::sync::mpsc::Receiver<String>,
+    rrd: PathBuf,
+}
+
+/// Starts `valhil-logger` from next to `exe` and waits until it has subscribed (it prints
+/// `ready`). The logger is not needed to fly: when it is missing or fails to start, warns and
+/// returns `None`.
+fn spawn_logger(
+    exe: &Path,
+    config: &Path,
+    prefix: &str,
+    rrd: &Path,
+    connect: Option<&str>,
+) -> Option<LoggerProc> {
+    let bin = exe.with_file_name("valhil-logger");
+    if !bin.exists() {
+        eprintln!(
+            "valhil run: warning: {} not found, the run is not recorded (build it with `cargo build -p valhil-logger`)",
+            bin.display()
+        );
+        return None;
+    }
+    let mut cmd = Command::new(&bin);
+    cmd.args(["--prefix", prefix, "--ready", "--json", "--config"])
+        .arg(config)
+        .arg("--rrd")
+        .arg(rrd)
+        .stdout(Stdio::piped());
+    if let Some(url) = connect {
+        cmd.args(["--connect", url]);
+    }
+    let mut child = match cmd.spawn() {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!(
+                "valhil run: warning: starting {}: {e}; the run is not recorded",
+                bin.display()
+            );
+            return None;
+        }
+    };
+    let Some(stdout) = child.stdout.take() else {
+        let _ = child.kill();
+        let _ = child.wait();
+        return None;
+    };
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    match rx.recv_timeout(Duration::from_secs(30)) {
+        Ok(line) if line == "ready" => Some(LoggerProc {
+            child,
+            lines: rx,
+            rrd: rrd.to_path_buf(),
+        }),
+        other => {
+            eprintln!(
+                "valhil run: warning: valhil-logger did not report ready ({other:?}); the run is not recorded"
+            );
+            let _ = child.kill();
+            let _ = child.wait();
+            None
+        }
+    }
+}
+
 fn terminate(child: &mut Child) {
     if let Ok(pid) = i32::try_from(child.id()) {
         // SAFETY: kill(2) with a child's pid and SIGTERM has no memory effects.
@@ -275,8 +381,57 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         };
         health_subs.push((n, services.subscriber::<LoopHealth>(Stream::Health(id))?));
     }
-    let mut bus = open_bus(&cfg.run.bus, &BusOptions::default())
+    let bus = open_bus(&cfg.run.bus, &BusOptions::default())
         .with_context(|| format!("opening CAN bus `{}` to watch it", cfg.run.bus))?;
+    let candump_path = cfg.run.candump.then(|| {
+        opts.candump
+            .clone()
+            .unwrap_or_else(|| run_dir.with_extension("candump"))
+    });
+    let watcher = CanWatcher::start(bus, &candump_iface(&cfg.run.bus), candump_path.as_deref())
+        .with_context(|| match &candump_path {
+            Some(p) => format!("starting the CAN log {}", p.display()),
+            None => "starting the CAN watcher".to_string(),
+        })?;
+
+    // The logger first, so that it sees the nodes' first samples.
+    let rrd_path = opts
+        .rrd
+        .clone()
+        .unwrap_or_else(|| run_dir.with_extension("rrd"));
+    let mut logger = if cfg.run.logger && !opts.no_logger {
+        spawn_logger(
+            &exe,
+            &config_path,
+            &prefix,
+            &rrd_path,
+            opts.connect.as_deref(),
+        )
+    } else {
+        if opts.rrd.is_some() || opts.connect.is_some() {
+            eprintln!("valhil run: warning: [run] logger = false, --rrd and --connect are ignored");
+        }
+        None
+    };
+
+    // Two controllers on one bus would drive each other's ESCs (two simulated runs on the
+    // default shm:valhil, say): listen briefly before this run's nodes send anything (other
+    // runs command their ESCs at 400 Hz), and refuse if another controller is commanding.
+    let listen_until = Instant::now() + Duration::from_millis(100);
+    while watcher.esc_commands() == 0 && Instant::now() < listen_until {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    if watcher.esc_commands() > 0 {
+        if let Some(mut l) = logger.take() {
+            terminate(&mut l.child);
+            wait_or_kill(&mut l.child, Duration::from_secs(5));
+        }
+        anyhow::bail!(
+            "another controller is already commanding ESCs on the bus `{}` ({} ESC commands seen before this run started): give this run its own bus (--bus shm:<name>, or [run] bus)",
+            cfg.run.bus,
+            watcher.esc_commands()
+        );
+    }
 
     // Start the nodes: the plant first, for its Tic pty.
     let mut procs: Vec<NodeProc> = Vec::new();
@@ -336,8 +491,6 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut failsafes = 0u32;
     let mut failures = 0u32;
     let mut restarts = 0u32;
-    let mut frames = 0u64;
-    let mut bits = 0u64;
     let mut latencies: Vec<u64> = Vec::new();
     let mut health: HashMap<String, LoopSummary> = HashMap::new();
     let mut last_truth: Option<PlantTruth> = None;
@@ -346,10 +499,6 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let live = opts.live && std::io::stderr().is_terminal();
     let mut last_status = Instant::now();
     loop {
-        while let Ok(Some(f)) = bus.try_recv() {
-            frames += 1;
-            bits += u64::from(f.wire_bits());
-        }
         let _ = cmd_sub.drain(|c| {
             last_sat = SaturationFlags {
                 motor: c.motor_saturated.iter().any(|&m| m != 0),
@@ -382,7 +531,13 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         let _ = fb_sub.drain(|f| failsafes = failsafes.max(f.failsafe_count));
         let _ = ev_sub.drain(|_| {});
         collect_health(&mut health_subs, &mut health);
-        // Supervise.
+        // Supervise. A dead logger is reported, not fatal: the run does not need it.
+        if let Some(l) = &mut logger
+            && let Ok(Some(status)) = l.child.try_wait()
+        {
+            eprintln!("valhil run: warning: valhil-logger exited ({status}); recording stopped");
+            logger = None;
+        }
         for p in &mut procs {
             if let Some(at) = p.restart_at {
                 if Instant::now() >= at && !stop.load(Ordering::SeqCst) {
@@ -466,8 +621,37 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     for p in &mut procs {
         wait_or_kill(&mut p.child, Duration::from_secs(5));
     }
+    // The logger last: it drains what the nodes sent last, finishes the file and reports.
+    let mut rrd = None;
+    let mut logger_samples = None;
+    let mut logger_lost_samples = None;
+    let mut logger_throughput = None;
+    let mut logger_busy_pct = None;
+    if let Some(mut l) = logger.take() {
+        terminate(&mut l.child);
+        wait_or_kill(&mut l.child, Duration::from_secs(20));
+        while let Ok(line) = l.lines.try_recv() {
+            if let Ok(doc) = serde_json::from_str::<serde_json::Value>(&line) {
+                logger_samples = doc["samples"].as_u64();
+                logger_lost_samples = doc["lost"].as_u64();
+                logger_throughput = doc["throughput_samples_per_busy_s"].as_f64();
+                logger_busy_pct = match (doc["busy_s"].as_f64(), doc["elapsed_s"].as_f64()) {
+                    (Some(b), Some(e)) if e > 0.0 => Some(100.0 * b / e),
+                    _ => None,
+                };
+            }
+        }
+        rrd = Some(l.rrd);
+    }
     collect_health(&mut health_subs, &mut health);
     let _ = fb_sub.drain(|f| failsafes = failsafes.max(f.failsafe_count));
+    let can = watcher.stop();
+    if let Some(e) = &can.first_error {
+        eprintln!(
+            "valhil run: warning: CAN watcher: {e} ({} lines not written)",
+            can.log_errors
+        );
+    }
     let lost =
         truth_sub.stats().lost + sp_sub.stats().lost + cmd_sub.stats().lost + fb_sub.stats().lost;
     latencies.sort_unstable();
@@ -505,14 +689,22 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         restarts,
         loops: health,
         can_bus_load_pct: if duration_s > 0.0 {
-            100.0 * bits as f64 / duration_s / 1e6
+            100.0 * can.bits as f64 / duration_s / 1e6
         } else {
             0.0
         },
-        can_frames: frames,
+        can_frames: can.frames,
+        can_overruns: can.overruns,
+        candump: can.log.clone(),
+        candump_lines: can.logged,
         lost_samples: lost,
         state_to_command_median_us: median_us,
         run_dir,
+        rrd,
+        logger_samples,
+        logger_lost_samples,
+        logger_throughput_samples_per_busy_s: logger_throughput,
+        logger_busy_pct,
         criteria: cfg.criteria,
     })
 }
@@ -551,6 +743,26 @@ impl RunSummary {
             );
         }
         s += &format!("  run folder: {}\n", self.run_dir.display());
+        if let Some(c) = &self.candump {
+            s += &format!(
+                "  CAN log: {} ({} frames; replay with `canplayer -I {} vcan0={}`)\n",
+                c.display(),
+                self.candump_lines,
+                c.display(),
+                crate::canlog::candump_iface(&self.bus)
+            );
+        }
+        if let Some(rrd) = &self.rrd {
+            s += &format!(
+                "  recording: {} ({} samples, {} lost; view it with `rerun {}`)\n",
+                rrd.display(),
+                self.logger_samples
+                    .map_or_else(|| "?".to_string(), |n| n.to_string()),
+                self.logger_lost_samples
+                    .map_or_else(|| "?".to_string(), |n| n.to_string()),
+                rrd.display()
+            );
+        }
         s
     }
 }

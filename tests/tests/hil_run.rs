@@ -17,10 +17,20 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// A shm CAN bus of this test's own: two simulated runs on one bus would drive each other's
+/// ESCs (`valhil run` refuses to start when it sees another controller's commands).
+fn own_bus(dir: &std::path::Path) -> String {
+    format!(
+        "shm:{}",
+        dir.file_name().and_then(|n| n.to_str()).unwrap_or("e2e")
+    )
+}
+
 fn run_json(args: &[&str], dir: &std::path::Path) -> Value {
     let out = Command::new(valhil_bin())
         .arg("run")
         .args(args)
+        .args(["--bus", &own_bus(dir)])
         .arg("--json")
         .current_dir(dir)
         .output()
@@ -67,7 +77,63 @@ fn val_at_3_37_kg_reaches_altitude_and_tracks_over_shm() {
     );
     assert_eq!(doc["lost_samples"], 0, "{doc}");
     check_loops(&doc);
+    check_candump(&doc, &dir);
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The run's CAN log: a candump file of every frame the supervisor saw, each line readable
+/// (by our parser, which refuses anything canplayer would not take), with the ESC commands,
+/// the ESC status and the NodeStatus of the DroneCAN nodes in it.
+fn check_candump(doc: &Value, dir: &std::path::Path) {
+    use valhil_drivers::can::candump::read_log;
+    let path = doc["candump"]
+        .as_str()
+        .unwrap_or_else(|| panic!("no candump in the summary: {doc}"));
+    // Relative to the run's working directory.
+    let text =
+        std::fs::read_to_string(dir.join(path)).unwrap_or_else(|e| panic!("reading {path}: {e}"));
+    let lines = read_log(text.as_bytes()).unwrap_or_else(|e| panic!("{path}: {e}"));
+    assert_eq!(
+        lines.len() as u64,
+        doc["candump_lines"].as_u64().unwrap(),
+        "{doc}"
+    );
+    // Every frame seen is logged (none lost to the watcher's receive buffer).
+    assert_eq!(doc["can_overruns"], 0, "{doc}");
+    assert_eq!(
+        lines.len() as u64,
+        doc["can_frames"].as_u64().unwrap(),
+        "{doc}"
+    );
+    // shm:<name> logs as interface <name>.
+    let iface = doc["bus"]
+        .as_str()
+        .and_then(|b| b.strip_prefix("shm:"))
+        .unwrap();
+    assert!(lines.iter().all(|l| l.iface == iface), "{iface}");
+    // DroneCAN message type ids (bits 8..23 of a message frame's id).
+    let types: std::collections::HashSet<u32> = lines
+        .iter()
+        .filter(|l| l.frame.id() & 0x80 == 0)
+        .map(|l| (l.frame.id() >> 8) & 0xFFFF)
+        .collect();
+    for (id, what) in [
+        (341, "uavcan.protocol.NodeStatus"),
+        (1031, "uavcan.equipment.esc.RPMCommand"),
+        (1034, "uavcan.equipment.esc.Status"),
+    ] {
+        assert!(types.contains(&id), "{what} ({id}) in {path}: {types:?}");
+    }
+    // Wall-clock stamps of this run: within the run's duration of each other.
+    let (first, last) = lines.iter().fold((u64::MAX, 0), |(a, b), l| {
+        (a.min(l.timestamp_us), b.max(l.timestamp_us))
+    });
+    let span_s = (last - first) as f64 / 1e6;
+    let duration_s = doc["duration_s"].as_f64().unwrap();
+    assert!(
+        span_s > 0.5 * duration_s && span_s < duration_s + 1.0,
+        "log spans {span_s} s of a {duration_s} s run"
+    );
 }
 
 /// ...and the standard airframe at the same mass does not.
@@ -109,7 +175,15 @@ fn killed_control_node_trips_failsafe_and_rejoins() {
     )
     .unwrap();
     let mut run = Command::new(valhil_bin())
-        .args(["run", "--json", "--duration", "40", "--config"])
+        .args([
+            "run",
+            "--json",
+            "--duration",
+            "40",
+            "--bus",
+            &own_bus(&dir),
+            "--config",
+        ])
         .arg(&cfg)
         .current_dir(&dir)
         .stdout(Stdio::piped())
@@ -195,6 +269,41 @@ fn killed_control_node_trips_failsafe_and_rejoins() {
         log.iter().any(|l| l.contains("the control node exited")),
         "{}",
         log.join("\n")
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Two controllers on one bus would drive each other's ESCs: a run refuses to start on a bus
+/// where another controller is already sending ESC commands, and says which bus.
+#[test]
+fn run_refuses_a_bus_another_controller_commands() {
+    use valhil_drivers::can::{BusOptions, CanBus, CanFrame, open_bus};
+    let _one = serial();
+    let dir = scratch("busy");
+    let bus = own_bus(&dir);
+    let mut other = open_bus(&bus, &BusOptions::default()).expect("open the shm bus");
+    // esc.RPMCommand (1031) from node 77, a single-frame transfer (tail byte: start, end).
+    let cmd = CanFrame::new((8 << 24) | (1031 << 8) | 77, &[0, 0, 0xC0]).unwrap();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    let sender = std::thread::spawn(move || {
+        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+            let _ = other.send(&cmd);
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    });
+    let out = Command::new(valhil_bin())
+        .args(["run", "--no-logger", "--duration", "5", "--bus", &bus])
+        .current_dir(&dir)
+        .output()
+        .expect("spawn valhil run");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    sender.join().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the run started anyway: {stderr}");
+    assert!(
+        stderr.contains("another controller") && stderr.contains(&bus),
+        "{stderr}"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -1,0 +1,121 @@
+//! `valhil-logger`: records every stream of a valhil run to a Rerun `.rrd` file (and a live
+//! viewer with `--connect`). `valhil run` starts it; see the crate docs of `valhil_logger`.
+//!
+//! `valhil-logger experiment …` takes `valhil experiment`'s arguments and runs the experiments
+//! here, recording every flight (`valhil experiment … --rrd PATH` comes here).
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use valhil_logger::{LoggerOptions, run};
+use valhil_runtime::config::Config;
+
+/// Record a valhil run into Rerun.
+#[derive(Debug, Parser)]
+#[command(name = "valhil-logger", version)]
+struct Args {
+    /// Run prefix of the services to record (`valhil/<prefix>/<stream>`).
+    #[arg(long)]
+    prefix: String,
+    /// The .rrd file to write [default: runs/<UTC timestamp>-<airframe>.rrd].
+    #[arg(long)]
+    rrd: Option<PathBuf>,
+    /// Also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy.
+    #[arg(long)]
+    connect: Option<String>,
+    /// The run's config (for the airframe and the path's waypoints) [default: built-in].
+    #[arg(long, short)]
+    config: Option<PathBuf>,
+    /// Send the gathered samples to Rerun this often (ms): longer batches make fewer, larger
+    /// chunks (a smaller file), shorter ones a livelier viewer.
+    #[arg(long, default_value_t = 1000)]
+    batch_ms: u64,
+    /// Print `ready` on stdout once subscribed (for the supervisor).
+    #[arg(long)]
+    ready: bool,
+    /// Print the report as JSON on stdout at exit.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `valhil-logger experiment …`: `valhil experiment` recorded.
+#[derive(Debug, Parser)]
+#[command(name = "valhil-logger experiment", version)]
+struct ExperimentCli {
+    #[command(flatten)]
+    args: valhil_runtime::cli::ExperimentArgs,
+}
+
+fn experiment(argv: Vec<std::ffi::OsString>) -> Result<()> {
+    let a = ExperimentCli::parse_from(argv).args;
+    let cfg = valhil_runtime::cli::load_config(&a.common.config)?;
+    let rec = valhil_logger::experiment::ExperimentRecorder::new(
+        a.rrd.clone(),
+        a.connect.as_deref(),
+        a.rrd_rate_hz,
+        &cfg.mission.waypoints_m,
+        cfg.mission.altitude_m,
+    )
+    .context("opening the recording")?;
+    valhil_runtime::cli::run_experiment(&a, &rec)?;
+    let report = rec.finish().context("recording the flights")?;
+    eprintln!(
+        "valhil-logger: {} flights, {} steps recorded{}",
+        report.flights,
+        report.steps,
+        report
+            .rrd
+            .as_ref()
+            .map(|p| format!(" -> {}", p.display()))
+            .unwrap_or_default()
+    );
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if argv.get(1).is_some_and(|a| a == "experiment") {
+        return experiment(argv[1..].to_vec());
+    }
+    let args = Args::parse();
+    let cfg = match &args.config {
+        Some(p) => Config::load(p).with_context(|| format!("reading config {}", p.display()))?,
+        None => Config::from_toml_str(valhil_runtime::run::SIM_TOML, "deploy/sim.toml")?,
+    };
+    let rrd = args.rrd.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(format!(
+            "{}-{}.rrd",
+            valhil_runtime::run::utc_stamp(),
+            cfg.run.airframe.name()
+        ))
+    });
+    let mut opts = LoggerOptions::new(&args.prefix, rrd);
+    opts.connect = args.connect.clone();
+    opts.waypoints_m = cfg.mission.waypoints_m.clone();
+    opts.altitude_m = cfg.mission.altitude_m;
+    opts.batch = std::time::Duration::from_millis(args.batch_ms.max(1));
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
+        .context("installing the SIGINT/SIGTERM handler")?;
+
+    let ready = args.ready;
+    let report = run(&opts, stop, || {
+        if ready {
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "ready");
+            let _ = out.flush();
+        }
+    })
+    .with_context(|| format!("logging run `{}`", args.prefix))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    eprintln!("{}", report.render());
+    Ok(())
+}

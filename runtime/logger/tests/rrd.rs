@@ -1,0 +1,509 @@
+//! The logger end to end: as its own process against samples published here, and inside a
+//! short `valhil run`; the `.rrd` it writes is checked with rerun-sdk's own tools
+//! (`rerun rrd verify`, `rerun rrd stats`, and a dataframe query in Python).
+//!
+//! Needs the rerun-sdk 0.36.3 CLI: `$VALHIL_RERUN`, or `rerun` next to `$VALHIL_PYTHON`
+//! (tests/run.sh installs tests/requirements.txt into that venv).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc::Receiver;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use valhil_runtime::samples::{
+    Event, EventLevel, NodeId, PlantTruth, Sample, StateEstimate, event_code,
+};
+use valhil_runtime::services::{ServiceSet, Stream};
+
+/// One run at a time: each is a handful of real-time processes on a small machine.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+const INSTALL: &str = "python3 -m venv /tmp/rr && /tmp/rr/bin/pip install rerun-sdk==0.36.3, then set VALHIL_RERUN=/tmp/rr/bin/rerun (tests/run.sh does this for its venv)";
+
+/// The rerun CLI of rerun-sdk 0.36.3.
+fn rerun_cli() -> PathBuf {
+    let candidate = std::env::var_os("VALHIL_RERUN")
+        .map(PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("VALHIL_PYTHON")
+                .map(|p| PathBuf::from(p).with_file_name("rerun"))
+                .filter(|p| p.exists())
+        });
+    let Some(cli) = candidate else {
+        panic!("no rerun CLI: neither VALHIL_RERUN nor a `rerun` next to VALHIL_PYTHON; {INSTALL}");
+    };
+    let out = Command::new(&cli)
+        .arg("--version")
+        .output()
+        .unwrap_or_else(|e| panic!("running {} --version: {e}; {INSTALL}", cli.display()));
+    let version = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        version.contains(" 0.36.3 "),
+        "{} is not rerun 0.36.3 ({version}); {INSTALL}",
+        cli.display()
+    );
+    cli
+}
+
+/// The Python of the rerun CLI's venv (for the dataframe check).
+fn rerun_python(cli: &Path) -> PathBuf {
+    let p = cli.with_file_name("python");
+    assert!(p.exists(), "no python next to {}; {INSTALL}", cli.display());
+    p
+}
+
+fn logger_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_valhil-logger"))
+}
+
+fn valhil_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("VALHIL_BIN") {
+        return PathBuf::from(p);
+    }
+    let bin = logger_bin().with_file_name("valhil");
+    assert!(
+        bin.exists(),
+        "{} not found: build it with `cargo build --bin valhil` (cargo test --workspace does) or set VALHIL_BIN",
+        bin.display()
+    );
+    bin
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("valhil-logger-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+fn rerun(cli: &Path, args: &[&str], rrd: &Path) -> Output {
+    let out = Command::new(cli)
+        .args(args)
+        .arg(rrd)
+        .env("RERUN_ANALYTICS", "0")
+        .output()
+        .unwrap_or_else(|e| panic!("running {} {args:?}: {e}", cli.display()));
+    assert!(
+        out.status.success(),
+        "rerun {args:?} {} failed: {}{}",
+        rrd.display(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Rows per entity in the file, and the rows a dataframe query on the `time` timeline
+/// returns for `entities` (with their value range).
+fn dataframe(cli: &Path, rrd: &Path, entities: &[&str]) -> Value {
+    dataframe_on(cli, rrd, "time", entities)
+}
+
+fn dataframe_on(cli: &Path, rrd: &Path, index: &str, entities: &[&str]) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/check_rrd.py");
+    let out = Command::new(rerun_python(cli))
+        .arg(script)
+        .args(["--index", index])
+        .arg(rrd)
+        .args(entities)
+        .output()
+        .expect("running check_rrd.py");
+    assert!(
+        out.status.success(),
+        "check_rrd.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("check_rrd.py prints JSON")
+}
+
+/// A logger process with its stdout lines.
+struct LoggerProc {
+    child: Child,
+    lines: Receiver<String>,
+}
+
+fn spawn_logger(prefix: &str, rrd: &Path) -> LoggerProc {
+    let mut child = Command::new(logger_bin())
+        .args(["--prefix", prefix, "--ready", "--json", "--rrd"])
+        .arg(rrd)
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("spawn valhil-logger");
+    let stdout = child.stdout.take().expect("stdout");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for l in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(l).is_err() {
+                break;
+            }
+        }
+    });
+    let first = rx.recv_timeout(Duration::from_secs(60));
+    assert_eq!(first.as_deref(), Ok("ready"), "the logger reports ready");
+    LoggerProc { child, lines: rx }
+}
+
+fn signal(child: &Child, sig: i32) {
+    let pid = i32::try_from(child.id()).expect("pid");
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "kill {pid} {sig}");
+}
+
+/// SIGTERM and the logger's JSON report.
+fn stop(mut l: LoggerProc) -> Value {
+    signal(&l.child, libc::SIGTERM);
+    let status = l.child.wait().expect("wait for the logger");
+    assert!(
+        status.success(),
+        "the logger exits cleanly on SIGTERM: {status}"
+    );
+    let line = l
+        .lines
+        .recv_timeout(Duration::from_secs(10))
+        .expect("a report line");
+    serde_json::from_str(&line).unwrap_or_else(|e| panic!("report {line:?}: {e}"))
+}
+
+fn stream_count(report: &Value, stream: &str) -> (u64, u64) {
+    let s = report["streams"]
+        .as_array()
+        .and_then(|v| v.iter().find(|s| s["stream"] == stream))
+        .unwrap_or_else(|| panic!("{stream} in {report}"));
+    (
+        s["received"].as_u64().unwrap_or(u64::MAX),
+        s["lost"].as_u64().unwrap_or(u64::MAX),
+    )
+}
+
+/// Every published sample is logged, gaps are counted as lost, SIGTERM drains what is
+/// queued before exit, and the file reads back with the exact row counts.
+#[test]
+fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("exact");
+    let prefix = format!("logexact{}", std::process::id());
+    let rrd = dir.join("exact.rrd");
+    let logger = spawn_logger(&prefix, &rrd);
+
+    let services = ServiceSet::builder()
+        .prefix(&prefix)
+        .node_name("logger-test")
+        .build()
+        .expect("services");
+    let mut state = services
+        .publisher::<StateEstimate>(Stream::State)
+        .expect("state publisher");
+    let mut truth = services
+        .publisher::<PlantTruth>(Stream::Truth)
+        .expect("truth publisher");
+    let mut events = services
+        .publisher::<Event>(Stream::Events)
+        .expect("events publisher");
+    events
+        .publish_stamped(Event::new(
+            EventLevel::Warn,
+            event_code::FAULT,
+            NodeId::Control,
+            "test warning",
+        ))
+        .expect("event");
+    // 400 samples fit in the logger's 512-sample buffers: none may be lost, however late it
+    // drains.
+    for i in 0..400 {
+        state
+            .publish_stamped(StateEstimate {
+                position_m: [f64::from(i), 0.0, 1.0],
+                ..Default::default()
+            })
+            .expect("state");
+        truth
+            .publish_stamped(PlantTruth {
+                position_m: [f64::from(i) * 0.01, 0.0, 1.0],
+                arm_m: [0.2; 4],
+                ..Default::default()
+            })
+            .expect("truth");
+    }
+    // Then a gap of 100 sequence numbers: counted as lost.
+    let mut late = StateEstimate::default();
+    late.stamp(500, valhil_runtime::samples::now_ns());
+    state.publish(&late).expect("state after the gap");
+
+    let report = stop(logger);
+    assert_eq!(stream_count(&report, "state"), (401, 100), "{report}");
+    assert_eq!(stream_count(&report, "truth"), (400, 0), "{report}");
+    assert_eq!(stream_count(&report, "events"), (1, 0), "{report}");
+    assert_eq!(report["lost"], 100, "{report}");
+
+    rerun(&cli, &["rrd", "verify"], &rrd);
+    let doc = dataframe(
+        &cli,
+        &rrd,
+        &[
+            "vehicle/state/position_m/x",
+            "vehicle/truth/position_m/x",
+            "vehicle/truth/arm_m/4",
+        ],
+    );
+    assert_eq!(doc["queried"]["vehicle/state/position_m/x"], 401, "{doc}");
+    assert_eq!(doc["queried"]["vehicle/truth/position_m/x"], 400, "{doc}");
+    // A constant: only the ends of each batch's run of equal values are stored.
+    let constant = doc["queried"]["vehicle/truth/arm_m/4"]
+        .as_u64()
+        .unwrap_or(0);
+    assert!((2..400).contains(&constant), "{doc}");
+    assert_eq!(doc["rows"]["world/vehicle"], 400, "{doc}");
+    assert_eq!(doc["rows"]["events"], 1, "{doc}");
+    assert!(
+        doc["rows"]["world/vehicle/arms"].as_u64() >= Some(1),
+        "{doc}"
+    );
+    assert!(
+        doc["static"]
+            .as_array()
+            .is_some_and(|s| s.iter().any(|e| e == "world")),
+        "{doc}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The file is written as the run goes: a logger killed with SIGKILL leaves a file that
+/// rerun reads, with what was flushed before the kill, and that `rerun rrd optimize` completes.
+#[test]
+fn killed_logger_leaves_a_readable_rrd() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("kill");
+    let prefix = format!("logkill{}", std::process::id());
+    let rrd = dir.join("killed.rrd");
+    let logger = spawn_logger(&prefix, &rrd);
+    let services = ServiceSet::builder()
+        .prefix(&prefix)
+        .node_name("logger-test")
+        .build()
+        .expect("services");
+    let mut state = services
+        .publisher::<StateEstimate>(Stream::State)
+        .expect("state publisher");
+    for _ in 0..200 {
+        state
+            .publish_stamped(StateEstimate::default())
+            .expect("state");
+    }
+    // Wait until the periodic flush has put the samples in the file (the scalar chunks
+    // make it grow well past the header and the static scene).
+    let empty = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0) < empty + 4096 {
+        assert!(Instant::now() < deadline, "the logger never flushed");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut child = logger.child;
+    signal(&child, libc::SIGKILL);
+    let _ = child.wait();
+
+    // Without the footer (written at a clean exit) `rerun rrd verify` refuses the file, but
+    // rerun reads it, and `rerun rrd optimize` turns it into a complete one.
+    rerun(&cli, &["rrd", "stats"], &rrd);
+    let doc = dataframe(&cli, &rrd, &["vehicle/state/position_m/x"]);
+    assert!(
+        doc["queried"]["vehicle/state/position_m/x"].as_u64() > Some(0),
+        "{doc}"
+    );
+    let fixed = dir.join("fixed.rrd");
+    let out = rerun(&cli, &["rrd", "optimize"], &rrd);
+    std::fs::write(&fixed, &out.stdout).expect("writing the optimized file");
+    rerun(&cli, &["rrd", "verify"], &fixed);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `valhil run` starts the logger, stops it last, and names the recording in its summary;
+/// the recording holds every stream.
+#[test]
+fn valhil_run_records_every_stream() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("run");
+    let rrd = dir.join("run.rrd");
+    let out = Command::new(valhil_bin())
+        .args([
+            "run",
+            "--bus",
+            &format!("shm:logrun{}", std::process::id()),
+            "--duration",
+            "8",
+            "--payload-kg",
+            "0",
+            "--json",
+            "--rrd",
+        ])
+        .arg(&rrd)
+        .current_dir(&dir)
+        .output()
+        .expect("spawn valhil run");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "valhil run failed: {stderr}");
+    let summary: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"));
+    assert_eq!(
+        summary["rrd"].as_str().map(PathBuf::from),
+        Some(rrd.clone()),
+        "{summary}"
+    );
+    assert!(
+        summary["logger_samples"].as_u64() > Some(10_000),
+        "{summary}"
+    );
+    assert_eq!(summary["logger_lost_samples"], 0, "{summary}");
+
+    rerun(&cli, &["rrd", "verify"], &rrd);
+    let stats = rerun(&cli, &["rrd", "stats"], &rrd);
+    let stats = String::from_utf8_lossy(&stats.stdout).to_string()
+        + &String::from_utf8_lossy(&stats.stderr);
+    println!("rerun rrd stats:\n{stats}");
+    assert!(stats.to_lowercase().contains("chunk"), "{stats}");
+
+    let entities = [
+        "vehicle/state/position_m/x",
+        "vehicle/setpoint/position_m/x",
+        "vehicle/command/rotor_speed_rad_s/m1",
+        "vehicle/command/arm_m/1",
+        "vehicle/feedback/esc/1/rpm",
+        "vehicle/truth/position_m/z",
+        "health/control/jitter_p99_us",
+        "health/plant/rate_hz",
+    ];
+    let doc = dataframe(&cli, &rrd, &entities);
+    println!("rows: {doc}");
+    for e in entities {
+        assert!(doc["queried"][e].as_u64() > Some(0), "{e}: {doc}");
+    }
+    // The 1 kHz plant over about 8 s.
+    assert!(
+        doc["queried"]["vehicle/truth/position_m/z"].as_u64() > Some(4000),
+        "{doc}"
+    );
+    // The values are the flight's: it climbed from the ground, and the rotors spun up.
+    let range = |e: &str, i: usize| doc["range"][e][i].as_f64().unwrap_or(f64::NAN);
+    assert!(range("vehicle/truth/position_m/z", 0) < 0.1, "{doc}");
+    assert!(range("vehicle/truth/position_m/z", 1) > 1.0, "{doc}");
+    assert!(
+        range("vehicle/command/rotor_speed_rad_s/m1", 1) > 100.0,
+        "{doc}"
+    );
+    assert!(
+        (0.19..=0.31).contains(&range("vehicle/command/arm_m/1", 2)),
+        "{doc}"
+    );
+    for e in [
+        "events",
+        "world/vehicle",
+        "world/vehicle/arms",
+        "world/vehicle/rotors",
+        "world/trajectory",
+    ] {
+        assert!(doc["rows"][e].as_u64() > Some(0), "{e}: {doc}");
+    }
+    for e in ["world", "world/path", "world/path/waypoints"] {
+        assert!(
+            doc["static"]
+                .as_array()
+                .is_some_and(|s| s.iter().any(|x| x == e)),
+            "static {e}: {doc}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `valhil experiment payload-tracking --rrd` (run by valhil-logger): both airframes' flights
+/// under their own entity paths on the `sim_time` timeline, VAL climbing to the flight
+/// altitude and following the path, with the experiment's tables still on stdout.
+#[test]
+fn experiment_recording_holds_both_airframes() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("experiment");
+    let rrd = dir.join("tracking.rrd");
+    let out = Command::new(valhil_bin())
+        .args([
+            "experiment",
+            "payload-tracking",
+            "--mass-kg",
+            "3.37",
+            "--json",
+            "--rrd-rate-hz",
+            "20",
+            "--rrd",
+        ])
+        .arg(&rrd)
+        .current_dir(&dir)
+        .output()
+        .expect("spawn valhil experiment");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "valhil experiment failed: {stderr}");
+    let doc: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("the experiment's JSON on stdout ({e}); stderr: {stderr}"));
+    let runs = doc["payload_tracking"]["runs"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{doc}"));
+    assert_eq!(runs.len(), 2, "{doc}");
+
+    rerun(&cli, &["rrd", "verify"], &rrd);
+    let val = "experiment/payload_tracking/val/3.37kg";
+    let std = "experiment/payload_tracking/standard/3.37kg";
+    let entities: Vec<String> = [val, std]
+        .iter()
+        .flat_map(|r| {
+            ["position_m/z", "position_m/x", "attitude_rad/pitch"]
+                .iter()
+                .map(move |l| format!("{r}/{l}"))
+        })
+        .collect();
+    let names: Vec<&str> = entities.iter().map(String::as_str).collect();
+    let rr = dataframe_on(&cli, &rrd, "sim_time", &names);
+    println!("{rr}");
+    for (root, run) in [(val, &runs[0]), (std, &runs[1])] {
+        // 20 samples per simulated second of the flight (the interior of runs of equal
+        // values aside: x stays 0 in the climb, but the altitude moves from start to end).
+        let duration_s = run["duration_s"].as_f64().unwrap();
+        let rows = rr["queried"][format!("{root}/position_m/z")]
+            .as_u64()
+            .unwrap_or(0) as f64;
+        assert!(
+            (rows - 20.0 * duration_s).abs() <= 2.0,
+            "{root}: {rows} rows for {duration_s} s: {rr}"
+        );
+    }
+    // VAL reached the 10 m flight altitude and tracks; the recording shows the climb.
+    assert_eq!(runs[0]["airframe"], "val");
+    assert_eq!(runs[0]["tracks"], true, "{doc}");
+    let max_z = rr["range"][format!("{val}/position_m/z")][1]
+        .as_f64()
+        .unwrap_or(0.0);
+    assert!((9.0..11.0).contains(&max_z), "VAL max z {max_z}: {rr}");
+    // The 3D scene: the path, and each flight's trajectory and pose.
+    for e in [
+        "world/path",
+        "world/payload_tracking/val/3.37kg/trajectory",
+        "world/payload_tracking/standard/3.37kg/trajectory",
+    ] {
+        assert!(
+            rr["static"]
+                .as_array()
+                .is_some_and(|s| s.iter().any(|x| x == e)),
+            "static {e}: {rr}"
+        );
+    }
+    assert!(
+        rr["rows"]["world/payload_tracking/val/3.37kg/vehicle"].as_u64() > Some(10),
+        "{rr}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
