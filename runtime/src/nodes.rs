@@ -485,6 +485,43 @@ struct TicShared {
 /// Consecutive failed Tic exchanges that count as a fault.
 const TIC_FAILURES_FOR_FAULT: u32 = 5;
 
+/// A set target also resets the Tic's command timeout (1 s by default), so each board's target
+/// is sent when it changes and at least this often (ns).
+const TIC_RESEND_NS: u64 = 200_000_000;
+
+/// When to send each board its target: when it changed, and when it was last sent
+/// [`TIC_RESEND_NS`] ago or longer. Timed on the loop clock, not counted in grid slots: under
+/// [`MissPolicy::Skip`] a late loop skips slots, and a resend keyed on every 20th slot could be
+/// skipped for longer than the command timeout (it was, under the VM's emulated CPU: the
+/// boards timed out, entered safe start, and the failsafe stopped the flight).
+#[derive(Debug, Clone, Copy)]
+struct TargetResend {
+    sent_m: [f64; 4],
+    sent_ns: [Option<u64>; 4],
+}
+
+impl TargetResend {
+    fn new() -> Self {
+        Self {
+            sent_m: [f64::NAN; 4],
+            sent_ns: [None; 4],
+        }
+    }
+
+    /// Whether board `i` should be sent `target_m` at `now_ns`.
+    fn due(&self, i: usize, target_m: f64, now_ns: u64) -> bool {
+        target_m.is_finite()
+            && (self.sent_ns[i].is_none_or(|t| now_ns.saturating_sub(t) >= TIC_RESEND_NS)
+                || (target_m - self.sent_m[i]).abs() > 1e-5)
+    }
+
+    /// Board `i` was sent `target_m` at `now_ns`.
+    fn sent(&mut self, i: usize, target_m: f64, now_ns: u64) {
+        self.sent_m[i] = target_m;
+        self.sent_ns[i] = Some(now_ns);
+    }
+}
+
 fn tic_thread(
     ports: Vec<SharedPort<serialport::TTYPort>>,
     configs: Vec<TicDriverConfig>,
@@ -515,16 +552,12 @@ fn tic_thread(
         .miss_policy(MissPolicy::Skip)
         .stop_flag(stop)
         .build()?;
-    let mut last_sent = [f64::NAN; 4];
+    let mut resend = TargetResend::new();
     lp.run(|tick| {
         let targets = shared.lock().map(|s| s.targets_m).unwrap_or([f64::NAN; 4]);
-        for (i, d) in drivers.iter_mut().enumerate() {
-            // A set target also resets the Tic's command timeout; resend at least every 0.2 s.
-            if targets[i].is_finite()
-                && ((targets[i] - last_sent[i]).abs() > 1e-5 || tick.index.is_multiple_of(20))
-                && d.set_target_arm_m(targets[i]).is_ok()
-            {
-                last_sent[i] = targets[i];
+        for (i, d) in drivers.iter_mut().enumerate().take(4) {
+            if resend.due(i, targets[i], tick.wake_ns) && d.set_target_arm_m(targets[i]).is_ok() {
+                resend.sent(i, targets[i], tick.wake_ns);
             }
         }
         // Read one board per tick, so each board is read at 25 Hz: its position three
@@ -538,6 +571,14 @@ fn tic_thread(
                     if let Ok(mut s) = shared.lock() {
                         s.operation_state[i] = st.operation_state.to_u8();
                         s.error_bits[i] = st.error_status.0;
+                        if st.error_status.0 != 0 && !s.faulted[i] {
+                            eprintln!(
+                                "[actuators] Error: Tic board of arm {}: error status {} (errors occurred: {})",
+                                i + 1,
+                                st.error_status.names().join(", "),
+                                st.errors_occurred.names().join(", ")
+                            );
+                        }
                         s.faulted[i] = st.error_status.0 != 0;
                     }
                 })
@@ -549,12 +590,18 @@ fn tic_thread(
                 })
             };
             if let Ok(mut s) = shared.lock() {
-                if ok.is_ok() {
-                    s.failures[i] = 0;
-                } else {
-                    s.failures[i] += 1;
-                    if s.failures[i] >= TIC_FAILURES_FOR_FAULT {
-                        s.faulted[i] = true;
+                match ok {
+                    Ok(()) => s.failures[i] = 0,
+                    Err(e) => {
+                        s.failures[i] += 1;
+                        if s.failures[i] >= TIC_FAILURES_FOR_FAULT && !s.faulted[i] {
+                            eprintln!(
+                                "[actuators] Error: Tic board of arm {}: {} failed exchanges in a row, the last: {e}",
+                                i + 1,
+                                s.failures[i]
+                            );
+                            s.faulted[i] = true;
+                        }
                     }
                 }
             }
@@ -751,4 +798,33 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
         }
     }
     error.map_or(Ok(()), Err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A late 100 Hz loop that skips slots so that it never runs a multiple of 20 still sends
+    /// an unchanged target at least every `TIC_RESEND_NS`, well inside the Tic's 1 s command
+    /// timeout; a changed target goes out at once; a NaN target never.
+    #[test]
+    fn tic_targets_are_resent_on_time_not_on_slots() {
+        let period_ns = 10_000_000;
+        let mut r = TargetResend::new();
+        let mut sends = Vec::new();
+        // Slots 1, 4, 7, ...: every third slot, none a multiple of 20 before slot 40.
+        for index in (1..40u64).step_by(3) {
+            let now = index * period_ns;
+            if r.due(0, 0.2, now) {
+                r.sent(0, 0.2, now);
+                sends.push(index);
+            }
+        }
+        assert_eq!(sends, [1, 22]);
+        let now = 40 * period_ns;
+        assert!(!r.due(0, 0.2, now));
+        assert!(r.due(0, 0.21, now));
+        assert!(!r.due(1, f64::NAN, now));
+        assert!(r.due(1, 0.2, now));
+    }
 }
