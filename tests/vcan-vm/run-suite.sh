@@ -7,8 +7,8 @@
 #   --vm            always use the VM (default: the VM unless the host kernel has CAN)
 #   --direct        never use the VM: the host must have CAN (then deploy/setup-vcan.sh is
 #                   run, which needs root)
-#   --timeout S     the whole VM run (default 540)
-#   --step-timeout S  each step (default 180)
+#   --timeout S     the whole VM run (default 600)
+#   --step-timeout S  each step (default: the step's own, 180 unless add_step gives one)
 #   --only NAME     run only this step (repeatable)
 #   --list          list the steps
 #
@@ -20,7 +20,8 @@
 # Adding a step: write a run function (runs in the guest as root, cwd = repository root,
 # vcan0 and vcan1 up, nothing else running), optionally a build function (runs on the host
 # before the VM boots; it exports VALHIL_SUITE_* variables for the run function, since the
-# VM gets VALHIL_* variables), and register both with add_step in register_steps below.
+# VM gets VALHIL_* variables), and register both with add_step in register_steps below. Steps
+# start things only once what they need is ready (wait_for a condition, never a fixed sleep).
 set -uo pipefail
 
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
@@ -29,13 +30,15 @@ SELF="$HERE/run-suite.sh"
 CARGO=${CARGO:-cargo}
 
 STEP_NAMES=()
-declare -A STEP_RUN=() STEP_BUILD=()
+declare -A STEP_RUN=() STEP_BUILD=() STEP_TIMEOUT=()
+DEFAULT_STEP_TIMEOUT=180
 
-# add_step NAME RUN_FUNCTION [BUILD_FUNCTION]
+# add_step NAME RUN_FUNCTION [BUILD_FUNCTION [TIMEOUT_S]]
 add_step() {
     STEP_NAMES+=("$1")
     STEP_RUN[$1]=$2
     STEP_BUILD[$1]=${3:-}
+    STEP_TIMEOUT[$1]=${4:-$DEFAULT_STEP_TIMEOUT}
 }
 
 note() { printf 'vcan-suite: %s\n' "$*" >&2; }
@@ -178,12 +181,17 @@ build_valhil_run() {
     fi
 }
 
+# Counts the raw CAN sockets that receive every frame of vcan0 (candump's, pydronecan's): one
+# line each in the kernel's rx_all receive list.
+rx_all_vcan0() { grep -c '^ *vcan0 ' /proc/net/can/rcvlist_all; }
+
 run_valhil_run() {
-    local dir out dump peer rc
+    local dir out dump peer rc t0
     dir=$(mktemp -d)
     out="$dir/summary.json"
     dump="$dir/candump.log"
     peer="$dir/peer.json"
+    t0=$SECONDS
     # The whole run as on the bench (deploy/bench.toml: plant and nodes on vcan0), with the
     # loops slowed and the timeouts widened: a software-emulated CPU cannot keep 1 kHz loops,
     # and timing in the VM is not what this step checks. A light payload climbs quickly.
@@ -220,29 +228,74 @@ gnss_timeout_ms = 2000.0
 [run.tic]
 ports = ["emulated"]
 TOML
-    # Outside observers on the real bus, started first: pydronecan listens for 40 s while the
-    # run comes up and flies, candump records the first 200 frames.
-    candump -L -n 200 -T 40000 vcan0 >"$dump" 2>/dev/null &
-    local dump_pid=$!
-    "$VALHIL_PYTHON" "$REPO/tests/peers/dronecan_listen.py" vcan0 40 >"$peer" &
-    local peer_pid=$!
+    local peer_pid="" dump_pid=""
+    # shellcheck disable=SC2317 # called on every way out
+    stop_observers() {
+        [ -n "$peer_pid" ] && kill "$peer_pid" 2>/dev/null
+        [ -n "$dump_pid" ] && kill "$dump_pid" 2>/dev/null
+        wait 2>/dev/null
+    }
+    # The outside observers listen before the run starts; the run starts only then.
+    # 1. pydronecan. Importing dronecan parses the whole DSDL tree: 25 to 60 s of CPU under
+    #    TCG. Started together with the run, it took one of the two vCPUs while the run came up
+    #    and was still importing when a failed run had already ended. So wait for its `ready`
+    #    (socket open, handlers registered). It runs niced, so that decoding every frame in
+    #    Python takes no CPU time from the run it observes (falling behind, it only loses
+    #    frames from its own socket queue). It listens until told to stop (SIGTERM).
+    nice -n 19 "$VALHIL_PYTHON" "$REPO/tests/peers/dronecan_listen.py" vcan0 900 \
+        >"$peer" 2>"$dir/peer.err" &
+    peer_pid=$!
+    # shellcheck disable=SC2317 # called through wait_for
+    peer_ready() {
+        kill -0 "$peer_pid" 2>/dev/null || return 0 # exited: stop waiting, reported below
+        grep -qx ready "$dir/peer.err"
+    }
+    if ! wait_for 200 peer_ready || ! grep -qx ready "$dir/peer.err"; then
+        note "pydronecan did not get ready on vcan0 (its stderr follows)"
+        sed 's/^/    peer: /' "$dir/peer.err"
+        stop_observers
+        return 1
+    fi
+    echo "pydronecan listening on vcan0 after $((SECONDS - t0)) s"
+    # 2. candump records the first 200 frames; it listens once its socket joins rx_all.
+    local sockets
+    sockets=$(rx_all_vcan0)
+    candump -L -n 200 -T 60000 vcan0 >"$dump" 2>/dev/null &
+    dump_pid=$!
+    # shellcheck disable=SC2317 # called through wait_for
+    candump_listening() {
+        kill -0 "$dump_pid" 2>/dev/null || return 0
+        [ "$(rx_all_vcan0)" -gt "$sockets" ]
+    }
+    if ! wait_for 30 candump_listening || ! kill -0 "$dump_pid" 2>/dev/null; then
+        note "candump did not start listening on vcan0"
+        stop_observers
+        return 1
+    fi
+    # 3. The run.
+    local t_run=$SECONDS
     (cd "$dir" && "$VALHIL_SUITE_VALHIL" run --config "$dir/vm.toml" --payload-kg 0 \
-        --duration 60 --json >"$out" 2>"$dir/run.err") &
-    local run_pid=$!
+        --duration 60 --json >"$out" 2>"$dir/run.err")
+    rc=$?
+    echo "valhil run took $((SECONDS - t_run)) s; pydronecan used $(ps -o time= -p "$peer_pid") of CPU"
+    kill -TERM "$peer_pid" 2>/dev/null
     wait "$peer_pid"
     local peer_rc=$?
+    peer_pid=""
+    # candump has ended after 200 frames; if not, it saw fewer (checked below).
+    kill "$dump_pid" 2>/dev/null
     wait "$dump_pid"
-    wait "$run_pid"
-    rc=$?
+    dump_pid=""
     echo "pydronecan on vcan0 saw: $(cat "$peer")"
     echo "candump vcan0 (first lines of $(wc -l <"$dump") frames):"
     head -n 5 "$dump" | sed 's/^/    /'
-    tail -n 5 "$dir/run.err" | sed 's/^/    run: /'
+    sed 's/^/    run: /' "$dir/run.err"
     if [ "$rc" != 0 ]; then
         note "valhil run exited with status $rc"
         return 1
     fi
     if [ "$peer_rc" != 0 ]; then
+        sed 's/^/    peer: /' "$dir/peer.err"
         note "pydronecan did not see NodeStatus, esc.Status and RPMCommand on vcan0"
         return 1
     fi
@@ -253,8 +306,13 @@ TOML
     python3 - "$out" <<'PY' || return 1
 import json, sys
 d = json.load(open(sys.argv[1]))
-print("valhil run over vcan0:", {k: d[k] for k in ("bus", "reached_altitude", "max_altitude_m", "can_bus_load_pct", "failsafes")})
-ok = d["bus"] == "vcan0" and d["reached_altitude"] and d["can_frames"] > 0
+print("valhil run over vcan0:", {k: d[k] for k in ("bus", "reached_altitude", "max_altitude_m", "crashed", "failsafes", "duration_s", "can_bus_load_pct")})
+print("loops (Hz, misses):", {n: (round(l["rate_hz"], 1), l["misses"]) for n, l in d["loops"].items()})
+# A flight that reached altitude and then crashed, or flew on in failsafe, is no pass.
+ok = (d["bus"] == "vcan0" and d["reached_altitude"] and not d["crashed"]
+      and d["failsafes"] == 0 and d["can_frames"] > 0)
+if not ok:
+    print("the run must reach altitude over vcan0 without crash or failsafe", file=sys.stderr)
 sys.exit(0 if ok else 1)
 PY
     rm -rf "$dir"
@@ -264,13 +322,10 @@ register_steps() {
     add_step driver-vcan-tests run_driver_vcan_tests build_driver_vcan_tests
     add_step candump-smoke run_candump_smoke
     add_step dronecan-esc-roundtrip run_esc_roundtrip build_esc_roundtrip
-    # The full HIL run over vcan0 with pydronecan and candump watching. Opt-in: under TCG it
-    # passed when run alone (VALHIL_VCAN_HIL=1 run-suite.sh --only valhil-run-vcan0, also under
-    # load) but failed inside the whole suite's boot (pydronecan heard nothing and the flight
-    # crashed), so it is not yet part of the default suite. VALHIL_VCAN_HIL=1 adds it.
-    if [ "${VALHIL_VCAN_HIL:-0}" = 1 ]; then
-        add_step valhil-run-vcan0 run_valhil_run build_valhil_run
-    fi
+    # The full HIL run over vcan0 with pydronecan and candump watching (slowed loops and
+    # widened timeouts under TCG, see run_valhil_run). Under TCG on a busy 2-core host the
+    # step took 75 to 150 s (pydronecan's start-up 24 to 57 s, the run up to its 60 s limit).
+    add_step valhil-run-vcan0 run_valhil_run build_valhil_run 300
 }
 
 # ---- inner mode: run steps (in the VM, or directly) and print result lines ---------------------
@@ -281,7 +336,7 @@ run_one() { # run_one NAME (in a fresh process, under the step timeout)
 }
 
 inner() {
-    local step_timeout=$1 name start rc secs reason
+    local step_timeout=$1 name start rc secs reason limit
     shift
     for name in "$@"; do
         [ -n "${STEP_RUN[$name]:-}" ] || {
@@ -289,15 +344,17 @@ inner() {
             continue
         }
         printf '\n==== step %s ====\n' "$name"
+        limit=$step_timeout
+        [ "$limit" = own ] && limit=${STEP_TIMEOUT[$name]}
         start=$(date +%s%N)
-        (cd "$REPO" && timeout -k 5 "$step_timeout" bash "$SELF" --run-one "$name")
+        (cd "$REPO" && timeout -k 5 "$limit" bash "$SELF" --run-one "$name")
         rc=$?
         secs=$(awk -v ns=$(($(date +%s%N) - start)) 'BEGIN { printf "%.1f", ns / 1e9 }')
         if [ "$rc" = 0 ]; then
             echo "vcan-suite-result PASS $name $secs"
         else
             reason="exit status $rc"
-            [ "$rc" = 124 ] && reason="timed out after ${step_timeout}s"
+            [ "$rc" = 124 ] && reason="timed out after ${limit}s"
             echo "vcan-suite-result FAIL $name $secs $reason"
         fi
     done
@@ -314,7 +371,7 @@ host_has_can() {
 }
 
 main() {
-    local mode=auto timeout=540 step_timeout=180 only=() name
+    local mode=auto timeout=600 step_timeout=own only=() name
     while [ $# -gt 0 ]; do
         case "$1" in
             --vm) mode=vm ;;
