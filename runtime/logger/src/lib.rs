@@ -341,9 +341,17 @@ pub fn arm_strips(arm_m: [f64; 4]) -> [[[f32; 3]; 2]; 4] {
 
 /// The default viewer layout sent with every recording: the 3D scene and the events on the
 /// left, tabs of time series (position, rotors, arms, loop health) on the right.
+///
+/// The viewer's own panels start collapsed, so the views get the whole window: the blueprint
+/// tree and the selection (each a click away, top right) and the time panel, which keeps its
+/// one-line time slider, on the `time` timeline (`sequence` is per producer). The play state is
+/// left to the viewer: a file opens at its end, whole plots and trajectory drawn (`Following`
+/// would do that too, but makes the plots scroll a window of the run along with the cursor).
 pub fn blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::components::PanelState;
     use rerun::blueprint::{
-        Blueprint, Horizontal, Spatial3DView, Tabs, TextLogView, TimeSeriesView, Vertical,
+        Blueprint, BlueprintPanel, Horizontal, SelectionPanel, Spatial3DView, Tabs, TextLogView,
+        TimePanel, TimeSeriesView, Vertical,
     };
     let series = |name: &str, queries: &[&str]| {
         TimeSeriesView::new(name)
@@ -384,6 +392,13 @@ pub fn blueprint() -> rerun::blueprint::Blueprint {
         ])
         .into(),
     ]))
+    .with_blueprint_panel(BlueprintPanel::from_state(PanelState::Collapsed))
+    .with_selection_panel(SelectionPanel::from_state(PanelState::Collapsed))
+    .with_time_panel(
+        TimePanel::new()
+            .with_state(PanelState::Collapsed)
+            .with_timeline("time"),
+    )
 }
 
 /// Trajectory points are kept at most this often (s of sample time).
