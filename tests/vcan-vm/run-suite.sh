@@ -274,7 +274,7 @@ TOML
     fi
     # 3. The run.
     local t_run=$SECONDS
-    (cd "$dir" && "$VALHIL_SUITE_VALHIL" run --config "$dir/vm.toml" --payload-kg 0 \
+    (cd "$dir" && "$VALHIL_SUITE_VALHIL" run --no-logger --config "$dir/vm.toml" --payload-kg 0 \
         --duration 60 --json >"$out" 2>"$dir/run.err")
     rc=$?
     echo "valhil run took $((SECONDS - t_run)) s; pydronecan used $(ps -o time= -p "$peer_pid") of CPU"
@@ -315,7 +315,59 @@ if not ok:
     print("the run must reach altitude over vcan0 without crash or failsafe", file=sys.stderr)
 sys.exit(0 if ok else 1)
 PY
+    replay_candump "$dir" "$out" || return 1
     rm -rf "$dir"
+}
+
+# The run's own CAN log (runs/<..>.candump, written by valhil run's supervisor) replays with
+# can-utils' canplayer: its first 500 frames, played from vcan0's log onto vcan1 (1 ms apart),
+# arrive on vcan1 as candump sees them, id and data unchanged and in order.
+replay_candump() {
+    local dir=$1 out=$2 log replayed rp sockets
+    log=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["candump"] or "")' "$out")
+    [ -n "$log" ] && log="$dir/$log"
+    [ -s "$log" ] || {
+        note "valhil run wrote no candump log (summary: candump = '$log')"
+        return 1
+    }
+    replayed="$dir/replayed.log"
+    sockets=$(grep -c '^ *vcan1 ' /proc/net/can/rcvlist_all)
+    candump -L vcan1 >"$replayed" &
+    rp=$!
+    # shellcheck disable=SC2317 # called through wait_for
+    vcan1_listening() { [ "$(grep -c '^ *vcan1 ' /proc/net/can/rcvlist_all)" -gt "$sockets" ]; }
+    wait_for 30 vcan1_listening || {
+        kill "$rp" 2>/dev/null
+        note "candump did not start listening on vcan1"
+        return 1
+    }
+    canplayer -I "$log" -g 1 -n 500 vcan1=vcan0
+    # candump has read what vcan1 delivered once the queue is empty: poll for the count.
+    # shellcheck disable=SC2317 # called through wait_for
+    replayed_all() { [ "$(wc -l <"$replayed")" -ge 500 ]; }
+    wait_for 30 replayed_all
+    kill "$rp" 2>/dev/null
+    wait "$rp" 2>/dev/null
+    echo "canplayer replayed $(wc -l <"$replayed") of the run's $(wc -l <"$log") logged frames onto vcan1"
+    python3 - "$log" "$replayed" <<'PY'
+import sys
+def frames(path, n):
+    out = []
+    for line in open(path):
+        parts = line.split()
+        if len(parts) >= 3:
+            out.append(parts[2].upper())
+        if len(out) == n:
+            break
+    return out
+want, got = frames(sys.argv[1], 500), frames(sys.argv[2], 500)
+if want != got:
+    print(f"replayed frames differ: {len(got)} of {len(want)}; first mismatch at",
+          next((i for i, (a, b) in enumerate(zip(want, got)) if a != b), min(len(want), len(got))),
+          file=sys.stderr)
+    sys.exit(1)
+print("replayed frames equal the log's, in order:", len(got))
+PY
 }
 
 register_steps() {
