@@ -105,11 +105,9 @@ fn check_candump(doc: &Value, dir: &std::path::Path) {
         doc["can_frames"].as_u64().unwrap(),
         "{doc}"
     );
-    // shm:<name> logs as interface <name>.
-    let iface = doc["bus"]
-        .as_str()
-        .and_then(|b| b.strip_prefix("shm:"))
-        .unwrap();
+    // shm:<name> logs as interface <name>, cut to an interface name's 15 characters.
+    let iface = valhil_runtime::canlog::candump_iface(doc["bus"].as_str().unwrap());
+    assert!(iface.len() <= 15 && doc["bus"].as_str().unwrap().contains(&iface));
     assert!(lines.iter().all(|l| l.iface == iface), "{iface}");
     // DroneCAN message type ids (bits 8..23 of a message frame's id).
     let types: std::collections::HashSet<u32> = lines
