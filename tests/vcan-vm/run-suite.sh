@@ -169,7 +169,10 @@ run_esc_roundtrip() {
 
 # ---- step: the full HIL run over vcan0, with candump and pydronecan on the bus ----------------
 build_valhil_run() {
-    "$CARGO" build --bin valhil || return 1
+    # The same selection as the test command's `cargo test --workspace`, so that its build is
+    # reused: `cargo build --bin valhil` alone unifies the dependencies' features differently
+    # and rebuilds dozens of crates.
+    "$CARGO" test --workspace --no-run --quiet || return 1
     export VALHIL_SUITE_VALHIL="${CARGO_TARGET_DIR:-$REPO/target}/debug/valhil"
     [ -x "$VALHIL_SUITE_VALHIL" ] || {
         note "no valhil binary at $VALHIL_SUITE_VALHIL"
@@ -320,8 +323,8 @@ PY
 }
 
 # The run's own CAN log (runs/<..>.candump, written by valhil run's supervisor) replays with
-# can-utils' canplayer: its first 500 frames, played from vcan0's log onto vcan1 (1 ms apart),
-# arrive on vcan1 as candump sees them, id and data unchanged and in order.
+# can-utils' canplayer: its first 500 frames, played from vcan0's log onto vcan1 at their
+# logged times, arrive on vcan1 as candump sees them, id and data unchanged and in order.
 replay_candump() {
     local dir=$1 out=$2 log replayed rp sockets
     log=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["candump"] or "")' "$out")
@@ -341,7 +344,13 @@ replay_candump() {
         note "candump did not start listening on vcan1"
         return 1
     }
-    canplayer -I "$log" -g 1 -n 500 vcan1=vcan0
+    # (This canplayer has no frame count option: play the first 500 lines.)
+    head -n 500 "$log" >"$dir/first500.candump"
+    canplayer -I "$dir/first500.candump" vcan1=vcan0 || {
+        kill "$rp" 2>/dev/null
+        note "canplayer failed"
+        return 1
+    }
     # candump has read what vcan1 delivered once the queue is empty: poll for the count.
     # shellcheck disable=SC2317 # called through wait_for
     replayed_all() { [ "$(wc -l <"$replayed")" -ge 500 ]; }
