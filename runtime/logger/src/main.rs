@@ -40,6 +40,23 @@ struct Args {
     /// Print the report as JSON on stdout at exit.
     #[arg(long)]
     json: bool,
+    /// Nice value of the logger and its threads (0 to 19): above the loops' 0, so that on a
+    /// busy machine the scheduler wakes the loops first; the logger has 512 samples of buffer
+    /// per stream to catch up with.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
+    nice: i32,
+}
+
+/// Lowers this thread's priority to `nice`; every thread started afterwards (the Rerun SDK's
+/// among them) inherits it.
+fn lower_priority(nice: i32) {
+    // SAFETY: setpriority(2) on the calling thread (who = 0); no memory is involved.
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) } != 0 {
+        eprintln!(
+            "valhil-logger: warning: setpriority({nice}): {}",
+            std::io::Error::last_os_error()
+        );
+    }
 }
 
 /// `valhil-logger experiment …`: `valhil experiment` recorded.
@@ -82,6 +99,8 @@ fn main() -> Result<()> {
         return experiment(argv[1..].to_vec());
     }
     let args = Args::parse();
+    // First, before any thread exists.
+    lower_priority(args.nice);
     let cfg = match &args.config {
         Some(p) => Config::load(p).with_context(|| format!("reading config {}", p.display()))?,
         None => Config::from_toml_str(valhil_runtime::run::SIM_TOML, "deploy/sim.toml")?,
