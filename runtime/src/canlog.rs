@@ -130,7 +130,12 @@ impl CanWatcher {
         let frames = Arc::new(AtomicU64::new(0));
         let esc_commands = Arc::new(AtomicU64::new(0));
         let (stop_t, frames_t, esc_t) = (stop.clone(), frames.clone(), esc_commands.clone());
-        let iface = iface.to_string();
+        // One line, rewritten for every frame: no allocation per frame.
+        let mut line = LogLine {
+            timestamp_us: 0,
+            iface: iface.to_string(),
+            frame: valhil_drivers::can::CanFrame::default(),
+        };
         let log = log.map(Path::to_path_buf);
         let thread = std::thread::Builder::new()
             .name("can-watch".into())
@@ -170,11 +175,8 @@ impl CanWatcher {
                                 esc_t.fetch_add(1, Ordering::Relaxed);
                             }
                             if let Some(w) = out.as_mut() {
-                                let line = LogLine {
-                                    timestamp_us: monotonic_to_unix_us(f.timestamp_ns),
-                                    iface: iface.clone(),
-                                    frame: f.frame,
-                                };
+                                line.timestamp_us = monotonic_to_unix_us(f.timestamp_ns);
+                                line.frame = f.frame;
                                 match write_line(w, &line) {
                                     Ok(()) => r.logged += 1,
                                     Err(e) => {

@@ -122,6 +122,15 @@ fn dataframe_on(cli: &Path, rrd: &Path, index: &str, entities: &[&str]) -> Value
     serde_json::from_slice(&out.stdout).expect("check_rrd.py prints JSON")
 }
 
+/// The run's services as the test publishes them.
+fn test_services(prefix: &str) -> ServiceSet {
+    ServiceSet::builder()
+        .prefix(prefix)
+        .node_name("logger-test")
+        .build()
+        .expect("services")
+}
+
 /// A logger process with its stdout lines.
 struct LoggerProc {
     child: Child,
@@ -192,11 +201,7 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     let rrd = dir.join("exact.rrd");
     let logger = spawn_logger(&prefix, &rrd);
 
-    let services = ServiceSet::builder()
-        .prefix(&prefix)
-        .node_name("logger-test")
-        .build()
-        .expect("services");
+    let services = test_services(&prefix);
     let mut state = services
         .publisher::<StateEstimate>(Stream::State)
         .expect("state publisher");
@@ -284,11 +289,7 @@ fn killed_logger_leaves_a_readable_rrd() {
     let prefix = format!("logkill{}", std::process::id());
     let rrd = dir.join("killed.rrd");
     let logger = spawn_logger(&prefix, &rrd);
-    let services = ServiceSet::builder()
-        .prefix(&prefix)
-        .node_name("logger-test")
-        .build()
-        .expect("services");
+    let services = test_services(&prefix);
     let mut state = services
         .publisher::<StateEstimate>(Stream::State)
         .expect("state publisher");
