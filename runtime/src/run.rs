@@ -23,10 +23,9 @@ use nalgebra::Vector3;
 use serde::Serialize;
 use valhil_controllers::mission::Phase;
 use valhil_drivers::can::{BusOptions, open_bus};
-
-use crate::canlog::{CanWatcher, candump_iface};
 use valhil_plant::params::Airframe;
 
+use crate::canlog::{CanWatcher, candump_iface};
 use crate::config::{Config, RestartPolicy};
 use crate::nodes::{NodeName, run_mass_kg};
 use crate::samples::{
@@ -227,6 +226,19 @@ fn spawn_node(
         .with_context(|| format!("spawning the {} node", name.name()))
 }
 
+/// A child's stdout as lines, read on a thread of their own.
+fn stdout_lines(stdout: std::process::ChildStdout) -> std::sync::mpsc::Receiver<String> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    rx
+}
+
 /// The logger process (`valhil-logger`) and the lines it prints on stdout.
 struct LoggerProc {
     child: Child,
@@ -276,14 +288,7 @@ fn spawn_logger(
         let _ = child.wait();
         return None;
     };
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
+    let rx = stdout_lines(stdout);
     match rx.recv_timeout(Duration::from_secs(30)) {
         Ok(line) if line == "ready" => Some(LoggerProc {
             child,
@@ -439,14 +444,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     if cfg.run.simulated_plant {
         let mut child = spawn_node(&exe, NodeName::Plant, &config_path, &prefix, None)?;
         let stdout = child.stdout.take().context("the plant node's stdout")?;
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
+        let rx = stdout_lines(stdout);
         if cfg.run.tic.ports.iter().any(|p| p == "emulated") {
             match rx.recv_timeout(Duration::from_secs(30)) {
                 Ok(line) => tic_pty = line.strip_prefix("tic-pty ").map(str::to_string),
