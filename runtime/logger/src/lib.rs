@@ -699,6 +699,11 @@ impl Logger {
             .map_err(LoggerError::rec)
     }
 
+    /// Samples received so far, all streams.
+    pub fn received(&self) -> u64 {
+        self.counts().iter().map(|s| s.received).sum()
+    }
+
     /// Received and lost counts so far, per stream.
     pub fn counts(&self) -> Vec<StreamCount> {
         let mut v = vec![
@@ -817,14 +822,18 @@ pub(crate) fn open_sinks(
 
 /// Runs the logger until `stop` is set: drains every tick, sends every batch, flushes every
 /// flush period; on stop, drains and sends once more, flushes and returns the report.
-/// `on_ready` is called once the subscribers are connected and the recording is open.
+/// `on_ready` is called once the subscribers are connected and the recording is open;
+/// `on_flush(n)` after every periodic flush that completed, with `n` the samples received and
+/// sent to the recording before it (all of them are in the file and the viewer by then).
 pub fn run(
     opts: &LoggerOptions,
     stop: Arc<AtomicBool>,
     on_ready: impl FnOnce(),
+    mut on_flush: impl FnMut(u64),
 ) -> Result<LoggerReport, LoggerError> {
     let mut logger = Logger::new(opts)?;
     on_ready();
+    let mut sent = 0u64;
     let t_start = Instant::now();
     let mut busy = Duration::ZERO;
     let mut last_batch = Instant::now();
@@ -836,12 +845,14 @@ pub fn run(
         logger.drain()?;
         if stopping || last_batch.elapsed() >= opts.batch {
             logger.send()?;
+            sent = logger.received();
             last_batch = Instant::now();
         }
         if !stopping && last_flush.elapsed() >= opts.flush {
             // A viewer that is gone must not stop the file: report and go on.
-            if let Err(e) = logger.flush(Duration::from_secs(2)) {
-                eprintln!("valhil-logger: flush: {e}");
+            match logger.flush(Duration::from_secs(2)) {
+                Ok(()) => on_flush(sent),
+                Err(e) => eprintln!("valhil-logger: flush: {e}"),
             }
             last_flush = Instant::now();
         }

@@ -37,6 +37,10 @@ struct Args {
     /// Print `ready` on stdout once subscribed (for the supervisor).
     #[arg(long)]
     ready: bool,
+    /// Print `flushed N` on stdout after every periodic flush, N the samples in the file by
+    /// then (for supervisors and tests that wait for data to be on disk).
+    #[arg(long)]
+    progress: bool,
     /// Print the report as JSON on stdout at exit.
     #[arg(long)]
     json: bool,
@@ -123,14 +127,26 @@ fn main() -> Result<()> {
     ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
         .context("installing the SIGINT/SIGTERM handler")?;
 
-    let ready = args.ready;
-    let report = run(&opts, stop, || {
-        if ready {
-            let mut out = std::io::stdout().lock();
-            let _ = writeln!(out, "ready");
-            let _ = out.flush();
-        }
-    })
+    let say = |line: std::fmt::Arguments| {
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{line}");
+        let _ = out.flush();
+    };
+    let (ready, progress) = (args.ready, args.progress);
+    let report = run(
+        &opts,
+        stop,
+        || {
+            if ready {
+                say(format_args!("ready"));
+            }
+        },
+        |n| {
+            if progress {
+                say(format_args!("flushed {n}"));
+            }
+        },
+    )
     .with_context(|| format!("logging run `{}`", args.prefix))?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);

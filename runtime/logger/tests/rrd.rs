@@ -9,7 +9,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc::Receiver;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::Value;
 use valhil_runtime::samples::{
@@ -137,10 +137,11 @@ struct LoggerProc {
     lines: Receiver<String>,
 }
 
-fn spawn_logger(prefix: &str, rrd: &Path) -> LoggerProc {
+fn spawn_logger(prefix: &str, rrd: &Path, extra: &[&str]) -> LoggerProc {
     let mut child = Command::new(logger_bin())
         .args(["--prefix", prefix, "--ready", "--json", "--rrd"])
         .arg(rrd)
+        .args(extra)
         .stdout(Stdio::piped())
         .spawn()
         .expect("spawn valhil-logger");
@@ -199,7 +200,7 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     let dir = scratch("exact");
     let prefix = format!("logexact{}", std::process::id());
     let rrd = dir.join("exact.rrd");
-    let logger = spawn_logger(&prefix, &rrd);
+    let logger = spawn_logger(&prefix, &rrd, &[]);
 
     let services = test_services(&prefix);
     let mut state = services
@@ -288,23 +289,31 @@ fn killed_logger_leaves_a_readable_rrd() {
     let dir = scratch("kill");
     let prefix = format!("logkill{}", std::process::id());
     let rrd = dir.join("killed.rrd");
-    let logger = spawn_logger(&prefix, &rrd);
+    let logger = spawn_logger(&prefix, &rrd, &["--progress"]);
     let services = test_services(&prefix);
     let mut state = services
         .publisher::<StateEstimate>(Stream::State)
         .expect("state publisher");
-    for _ in 0..200 {
+    const SENT: u64 = 200;
+    for _ in 0..SENT {
         state
             .publish_stamped(StateEstimate::default())
             .expect("state");
     }
-    // Wait until the periodic flush has put the samples in the file (the scalar chunks
-    // make it grow well past the header and the static scene).
-    let empty = std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0);
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while std::fs::metadata(&rrd).map(|m| m.len()).unwrap_or(0) < empty + 4096 {
-        assert!(Instant::now() < deadline, "the logger never flushed");
-        std::thread::sleep(Duration::from_millis(50));
+    // The logger says when a flush has put the samples in the file: `flushed N` once N of
+    // them were sent to the recording before a flush that completed.
+    loop {
+        let line = logger
+            .lines
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the logger reports its flushes (--progress)");
+        let n: u64 = line
+            .strip_prefix("flushed ")
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("a progress line, not {line:?}"));
+        if n >= SENT {
+            break;
+        }
     }
     let mut child = logger.child;
     signal(&child, libc::SIGKILL);
