@@ -16,6 +16,7 @@
 //!   halves, and 20000 random floats).
 
 mod dronecan_common;
+mod peers;
 
 use serde_json::{Value, json};
 use std::io::Write;
@@ -30,12 +31,10 @@ const SEED_RUST: u64 = 0x5EED_DC0D;
 const INSTALL_HINT: &str = "set VALHIL_PYTHON to a Python interpreter with pydronecan \
     (`pip install dronecan==1.0.27`)";
 
-fn python() -> String {
-    std::env::var("VALHIL_PYTHON").unwrap_or_else(|_| "python3".to_string())
-}
+use peers::python;
 
-fn peer_script() -> &'static str {
-    concat!(env!("CARGO_MANIFEST_DIR"), "/tests/peers/dronecan_peer.py")
+fn peer_script() -> std::path::PathBuf {
+    peers::script("dronecan_peer.py")
 }
 
 /// Runs the peer with `args`, feeding `input` on stdin; returns its JSON output.
@@ -67,7 +66,7 @@ fn run_peer(args: &[&str], input: Option<String>) -> Value {
     assert!(
         out.status.success(),
         "Python peer `{py} {} {}` failed ({}): {stderr}\n{INSTALL_HINT}",
-        peer_script(),
+        peer_script().display(),
         args.join(" "),
         out.status
     );

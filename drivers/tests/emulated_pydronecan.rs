@@ -11,6 +11,7 @@
 //! skipped.
 
 mod esc_common;
+mod peers;
 
 use std::collections::HashMap;
 use std::f64::consts::PI;
@@ -30,11 +31,8 @@ const INSTALL_HINT: &str = "set VALHIL_PYTHON to a Python interpreter with pydro
     (`pip install dronecan==1.0.27`)";
 
 fn run_peer(input: String) -> Value {
-    let py = std::env::var("VALHIL_PYTHON").unwrap_or_else(|_| "python3".to_string());
-    let script = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/peers/emulated_traffic.py"
-    );
+    let py = peers::python();
+    let script = peers::script("emulated_traffic.py");
     let mut child = Command::new(&py)
         .arg(script)
         .stdin(Stdio::piped())

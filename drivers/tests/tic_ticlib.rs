@@ -4,7 +4,8 @@
 //! it read; the values must agree with the emulator's own state. A missing ticlib fails the
 //! test, naming the install command.
 
-use std::path::Path;
+mod peers;
+
 use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,8 +18,8 @@ const INSTALL: &str = "pip install ticlib==0.3.0 pyserial";
 
 #[test]
 fn ticlib_drives_the_emulated_boards() {
-    let python = std::env::var("VALHIL_PYTHON").unwrap_or_else(|_| "python3".into());
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/peers/ticlib_check.py");
+    let python = peers::python();
+    let script = peers::script("ticlib_check.py");
 
     let mut emu = TicPtyEmulator::new(TicBus::with_devices(4, EmulatedTicConfig::default()))
         .expect("pty pair");

@@ -495,9 +495,19 @@ pub fn controller_airframe(a: Airframe) -> valhil_controllers::Airframe {
 mod tests {
     use super::*;
 
+    /// `deploy/`, from the directory cargo runs the test for (a binary reused from a shared
+    /// target dir that another clone built must read this clone's files), else the one it was
+    /// built in.
+    fn deploy_dir() -> std::path::PathBuf {
+        std::env::var_os("CARGO_MANIFEST_DIR")
+            .map(std::path::PathBuf::from)
+            .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+            .join("../deploy")
+    }
+
     #[test]
     fn shipped_config_parses_and_equals_defaults() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/valhil.toml");
+        let path = deploy_dir().join("valhil.toml");
         let c = Config::load(&path).unwrap();
         assert_eq!(
             c,
@@ -508,7 +518,7 @@ mod tests {
 
     #[test]
     fn shipped_run_configs_parse_and_say_what_they_promise() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy");
+        let dir = deploy_dir();
         let sim = Config::load(&dir.join("sim.toml")).unwrap();
         assert!(sim.run.bus.starts_with("shm:") && sim.run.auto_arm && sim.run.simulated_plant);
         let bench = Config::load(&dir.join("bench.toml")).unwrap();

@@ -106,7 +106,12 @@ fn dataframe(cli: &Path, rrd: &Path, entities: &[&str]) -> Value {
 }
 
 fn dataframe_on(cli: &Path, rrd: &Path, index: &str, entities: &[&str]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/check_rrd.py");
+    // The directory cargo runs the test for (a binary reused from a shared target dir that
+    // another clone built must read this clone's script), else the one it was built in.
+    let script = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .join("tests/check_rrd.py");
     let out = Command::new(rerun_python(cli))
         .arg(script)
         .args(["--index", index])
