@@ -4,12 +4,15 @@
 #   2. every Rust test (unit, property, doc, multi-process), with the Python peers
 #      (pydronecan, ticlib) as independent protocol checks;
 #   3. the vcan suite: SocketCAN tests on a real vcan0, in a QEMU VM when this kernel has
-#      no CAN (tests/vcan-vm/), directly when it has.
+#      no CAN (tests/vcan-vm/), directly when it has;
+#   4. the viewer smoke test: the headless Rerun viewer renders a short run's recording
+#      (tests/viewer/), and, as its negative control, refuses a recording without it.
 #
 #   tests/run.sh
 #
 # Needs: a Rust toolchain, python3 with venv, and for step 3 the Debian packages
-# qemu-system-x86 busybox-static can-utils (the harness says exactly what is missing).
+# qemu-system-x86 busybox-static can-utils (the harness says exactly what is missing), for
+# step 4 mesa-vulkan-drivers libvulkan1 (Vulkan on the CPU: lavapipe).
 # Caches live outside the clone, in ${VALHIL_CACHE:-~/.cache/valhil}: the cargo target dir
 # (unless CARGO_TARGET_DIR is set), the Python venv and the VM kernel.
 set -euo pipefail
@@ -44,9 +47,30 @@ step "vcan suite (tests/vcan-vm)"
 tests/vcan-vm/fetch-kernel.sh
 tests/vcan-vm/run-suite.sh 2>&1 | tee -a "$log"
 
+step "viewer smoke test (tests/viewer)"
+viewer=$(mktemp -d /tmp/valhil-viewer-smoke.XXXXXX)
+trap 'rm -f "$log"; rm -rf "$viewer"' EXIT
+# A 15 s run recorded by the test build's binaries, shown in the headless viewer.
+VALHIL_BIN=$CARGO_TARGET_DIR/debug tests/viewer/screenshot.sh --smoke "$viewer/run.png"
+# The negative control: a recording with one text line and no valhil layout must fail the
+# same check, or the check cannot tell a valhil run from an empty viewer.
+"$VALHIL_PYTHON" -c 'import rerun as rr, sys; rr.init("valhil"); rr.save(sys.argv[1]); rr.log("x", rr.TextLog("control"))' \
+    "$viewer/control.rrd"
+if tests/viewer/screenshot.sh --smoke "$viewer/control.rrd" "$viewer/control.png" >"$viewer/control.log" 2>&1; then
+    cat "$viewer/control.log"
+    echo "viewer smoke test: the check passed a recording without a valhil run" >&2
+    exit 1
+elif ! grep -q 'blank?' "$viewer/control.log"; then
+    cat "$viewer/control.log"
+    echo "viewer smoke test: the control failed, but not in the check" >&2
+    exit 1
+fi
+echo "viewer smoke test: the control recording fails the check, as it must"
+viewer_passed=1
+
 # One closing line for the whole run.
 passed=$(sed -n 's/^test result: [a-zA-Z]*\. \([0-9]*\) passed.*/\1/p' "$log" | paste -sd+ - | bc)
 failed=$(sed -n 's/^test result: [a-zA-Z]*\. [0-9]* passed; \([0-9]*\) failed.*/\1/p' "$log" | paste -sd+ - | bc)
 vcan_passed=$(sed -n 's/^\([0-9]*\) passed, \([0-9]*\) failed$/\1/p' "$log" | tail -n1)
 vcan_failed=$(sed -n 's/^\([0-9]*\) passed, \([0-9]*\) failed$/\2/p' "$log" | tail -n1)
-printf '\nvalhil: %s passed, %s failed\n' "$((passed + ${vcan_passed:-0}))" "$((failed + ${vcan_failed:-0}))"
+printf '\nvalhil: %s passed, %s failed\n' "$((passed + ${vcan_passed:-0} + viewer_passed))" "$((failed + ${vcan_failed:-0}))"

@@ -65,6 +65,14 @@ def shot(rerun: str, rrd: Path, out: Path, size: str, timeout: float, blueprint:
     # RUST_LOG=error: the viewer shows its log messages (renderer, port, "loading …") as
     # toasts over the views; without them the picture is the layout alone.
     env = dict(os.environ, RUST_LOG="error")
+    # A home of its own: the viewer restores the layout it last showed for an application id
+    # (~/.local/share/rerun/blueprints/valhil.rbl) and keeps its settings and analytics in
+    # ~/.config/rerun; the picture must depend on the recording alone, and a test must not
+    # write into the user's home.
+    viewer_home = tempfile.TemporaryDirectory(prefix="valhil-viewer-home.")
+    env["XDG_DATA_HOME"] = os.path.join(viewer_home.name, "data")
+    env["XDG_CONFIG_HOME"] = os.path.join(viewer_home.name, "config")
+    env["XDG_CACHE_HOME"] = os.path.join(viewer_home.name, "cache")
     args = [rerun, "--headless", "--renderer", "vulkan", "--window-size", size]
     args += ["--port", str(port), "--hide-welcome-screen", str(rrd)]
     if blueprint:
@@ -110,6 +118,7 @@ def shot(rerun: str, rrd: Path, out: Path, size: str, timeout: float, blueprint:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+        viewer_home.cleanup()
 
 
 def check(png: Path, size: str) -> None:

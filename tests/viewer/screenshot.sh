@@ -3,11 +3,12 @@
 # (its blueprint), at the end of the recording; and a smoke test of the viewer.
 #
 #   tests/viewer/screenshot.sh [RUN.rrd] [OUT.png]      # default: a fresh run, docs/viewer.png
-#   tests/viewer/screenshot.sh --smoke RUN.rrd OUT.png  # + assert OUT.png is 1600x1000, not blank
+#   tests/viewer/screenshot.sh --smoke [RUN.rrd] OUT.png  # + assert OUT.png is 1600x1000, not blank
 #
 # Without RUN.rrd it flies the default mission (deploy/sim.toml: VAL, 3.37 kg, ~94 s) with
-# the release binaries, in a scratch directory, on a run prefix and shm CAN bus of its own.
-# docs/viewer.png is made with no arguments.
+# the release binaries, in a scratch directory, on a run prefix and shm CAN bus of its own;
+# --smoke without RUN.rrd flies its first 15 s (RUN_DURATION). docs/viewer.png is made with
+# no arguments. tests/run.sh runs the smoke test (step 4) with the test build's binaries.
 #
 # The viewer runs headless (`rerun --headless`: egui's offscreen harness, no X server and no
 # Xvfb), rendering with Vulkan; on a machine without a GPU that is Mesa's lavapipe:
@@ -35,7 +36,12 @@ smoke=false
 if [ "${1:-}" = --smoke ]; then
     smoke=true
     shift
-    [ $# -eq 2 ] || die "usage: $0 --smoke RUN.rrd OUT.png"
+    case $# in
+    1) set -- "" "$1" ;;
+    2) ;;
+    *) die "usage: $0 --smoke [RUN.rrd] OUT.png" ;;
+    esac
+    RUN_DURATION=${RUN_DURATION:-15}
 fi
 case "${1:-}" in -h | --help)
     sed -n '2,/^set -e/p' "$0" | sed '$d; s/^# \{0,1\}//'
