@@ -8,6 +8,12 @@
 //! at most 1.1); the bench reports every pair, the median ratio and, from the runs with the
 //! logger, its sustained throughput (samples per second of busy time) and how busy it was.
 //!
+//! Without real-time priority the loops share the CPUs with everything else on the machine
+//! as equals, and single runs swing by 2x either way; `--fifo N` flies every run with the four
+//! loops under `SCHED_FIFO` at priority N (`[run.realtime.<node>] sched_fifo_priority`), the
+//! way a companion computer runs them, so the logger (nice 10, normal scheduler) can only
+//! take time the loops leave.
+//!
 //! The bench prints figures only; no test asserts a time.
 
 use std::fmt::Write as _;
@@ -53,6 +59,8 @@ pub struct LoggerBench {
     pub pair_ratios: Vec<f64>,
     /// Median of the pair ratios (target ≤ 1.1).
     pub median_ratio: f64,
+    /// The loops' `SCHED_FIFO` priority in every run (`None`: the normal scheduler).
+    pub sched_fifo_priority: Option<u8>,
 }
 
 fn median(v: &[f64]) -> f64 {
@@ -69,13 +77,24 @@ fn median(v: &[f64]) -> f64 {
     }
 }
 
-fn one_run(exe: &Path, dir: &Path, i: usize, logger: bool, duration_s: f64) -> Result<LoggerRun> {
+fn one_run(
+    exe: &Path,
+    dir: &Path,
+    i: usize,
+    logger: bool,
+    duration_s: f64,
+    config: Option<&Path>,
+) -> Result<LoggerRun> {
     let rrd = dir.join(format!("run{i}.rrd"));
     let mut cmd = Command::new(exe);
+    if let Some(c) = config {
+        cmd.arg("run").arg("--config").arg(c);
+    } else {
+        cmd.arg("run");
+    }
     // A bus of its own: another simulated run on the machine must not share it.
     let bus = format!("shm:benchlog{}", std::process::id());
     cmd.args([
-        "run",
         "--json",
         "--duration",
         &duration_s.to_string(),
@@ -121,15 +140,54 @@ fn one_run(exe: &Path, dir: &Path, i: usize, logger: bool, duration_s: f64) -> R
     })
 }
 
+/// The built-in run config (`deploy/sim.toml`) with the four loops under `SCHED_FIFO` at
+/// `priority`, as TOML.
+pub fn fifo_config(priority: u8) -> Result<String> {
+    anyhow::ensure!(
+        (1..=99).contains(&priority),
+        "--fifo {priority}: a SCHED_FIFO priority is 1 to 99"
+    );
+    let mut cfg = crate::config::Config::from_toml_str(crate::run::SIM_TOML, "deploy/sim.toml")?;
+    let rt = &mut cfg.run.realtime;
+    for node in [
+        &mut rt.plant,
+        &mut rt.sensors,
+        &mut rt.control,
+        &mut rt.actuators,
+    ] {
+        node.sched_fifo_priority = Some(priority);
+        // Refuse to fly at the normal priority when SCHED_FIFO is not granted: the bench
+        // would report the wrong comparison.
+        node.strict = true;
+    }
+    toml::to_string(&cfg).context("writing the bench's config")
+}
+
 /// Flies `pairs` pairs of `duration_s` runs with `exe` (the `valhil` binary), in scratch
-/// folder `dir`, alternately without and with the logger.
-pub fn bench_logger(exe: &Path, dir: &Path, pairs: usize, duration_s: f64) -> Result<LoggerBench> {
+/// folder `dir`, alternately without and with the logger; with `fifo`, the loops run under
+/// `SCHED_FIFO` at that priority.
+pub fn bench_logger(
+    exe: &Path,
+    dir: &Path,
+    pairs: usize,
+    duration_s: f64,
+    fifo: Option<u8>,
+) -> Result<LoggerBench> {
     anyhow::ensure!(pairs >= 1, "--pairs {pairs}: at least one pair");
     anyhow::ensure!(
         duration_s.is_finite() && duration_s >= 2.0,
         "--duration-s {duration_s}: at least 2 s"
     );
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let config = match fifo {
+        Some(p) => {
+            let path = dir.join("bench.toml");
+            std::fs::write(&path, fifo_config(p)?)
+                .with_context(|| format!("writing {}", path.display()))?;
+            Some(path)
+        }
+        None => None,
+    };
     let mut runs = Vec::new();
     let mut pair_ratios = Vec::new();
     for p in 0..pairs {
@@ -141,7 +199,7 @@ pub fn bench_logger(exe: &Path, dir: &Path, pairs: usize, duration_s: f64) -> Re
         };
         let mut pair = Vec::new();
         for logger in order {
-            let r = one_run(exe, dir, runs.len(), logger, duration_s)?;
+            let r = one_run(exe, dir, runs.len(), logger, duration_s, config.as_deref())?;
             eprintln!(
                 "bench logger: run {} (logger {}): control jitter p99 {:.1} us",
                 runs.len() + 1,
@@ -168,6 +226,7 @@ pub fn bench_logger(exe: &Path, dir: &Path, pairs: usize, duration_s: f64) -> Re
         median_ratio: median(&pair_ratios),
         runs,
         pair_ratios,
+        sched_fifo_priority: fifo,
     })
 }
 
@@ -175,8 +234,12 @@ impl LoggerBench {
     /// A readable report.
     pub fn render(&self) -> String {
         let mut s = format!(
-            "valhil run with the Rerun logger against without, {} s runs in ABBA order\n{:>4} {:>7} {:>16} {:>14} {:>7} {:>12} {:>15} {:>7} {:>9}\n",
+            "valhil run with the Rerun logger against without, {} s runs in ABBA order, loops {}\n{:>4} {:>7} {:>16} {:>14} {:>7} {:>12} {:>15} {:>7} {:>9}\n",
             self.duration_s,
+            self.sched_fifo_priority.map_or_else(
+                || "at the normal scheduler".to_string(),
+                |p| format!("under SCHED_FIFO {p}")
+            ),
             "run",
             "logger",
             "control_p99_us",
@@ -218,7 +281,26 @@ impl LoggerBench {
 
 #[cfg(test)]
 mod tests {
-    use super::median;
+    use super::{fifo_config, median};
+
+    #[test]
+    fn fifo_config_sets_every_loop_and_refuses_bad_priorities() {
+        let text = fifo_config(40).unwrap();
+        let cfg = crate::config::Config::from_toml_str(&text, "bench.toml").unwrap();
+        let rt = &cfg.run.realtime;
+        for node in [&rt.plant, &rt.sensors, &rt.control, &rt.actuators] {
+            assert_eq!(node.sched_fifo_priority, Some(40));
+            assert!(node.strict);
+        }
+        // The rest is the built-in run config.
+        let sim = crate::config::Config::from_toml_str(crate::run::SIM_TOML, "sim").unwrap();
+        assert_eq!(cfg.run.bus, sim.run.bus);
+        assert_eq!(cfg.mission.waypoints_m, sim.mission.waypoints_m);
+        for bad in [0, 100] {
+            let e = fifo_config(bad).unwrap_err().to_string();
+            assert!(e.contains("--fifo") && e.contains("1 to 99"), "{e}");
+        }
+    }
 
     #[test]
     fn median_of_odd_even_and_nan() {

@@ -189,6 +189,10 @@ enum BenchWhat {
         /// Length of each run (s).
         #[arg(long, default_value_t = 20.0)]
         duration_s: f64,
+        /// Fly the loops under SCHED_FIFO at this priority (1 to 99; 0 = the normal
+        /// scheduler), as on a companion computer; needs CAP_SYS_NICE or root.
+        #[arg(long, default_value_t = 0)]
+        fifo: u8,
     },
     /// Closed-loop steps per second on one thread, and the default sweep's wall time.
     Sim {
@@ -379,11 +383,18 @@ fn main() -> Result<()> {
                 common,
                 pairs,
                 duration_s,
+                fifo,
             } => {
                 let exe = std::env::current_exe().context("finding this program's path")?;
                 let dir = std::env::temp_dir()
                     .join(format!("valhil-bench-logger-{}", std::process::id()));
-                let r = valhil_runtime::bench_logger::bench_logger(&exe, &dir, pairs, duration_s);
+                let r = valhil_runtime::bench_logger::bench_logger(
+                    &exe,
+                    &dir,
+                    pairs,
+                    duration_s,
+                    (fifo > 0).then_some(fifo),
+                );
                 let _ = std::fs::remove_dir_all(&dir);
                 let r = r?;
                 if common.json {
