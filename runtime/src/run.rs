@@ -351,8 +351,14 @@ fn collect_health(
 pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let cfg = resolve_config(opts)?;
     let prefix = cfg.run.prefix.clone();
-    let run_dir =
-        PathBuf::from("runs").join(format!("{}-{}", utc_stamp(), cfg.run.airframe.name()));
+    // Absolute, so that the summary's paths name the files wherever it is read.
+    let absolute =
+        |p: PathBuf| std::path::absolute(&p).with_context(|| format!("resolving {}", p.display()));
+    let run_dir = absolute(PathBuf::from("runs").join(format!(
+        "{}-{}",
+        utc_stamp(),
+        cfg.run.airframe.name()
+    )))?;
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let config_path = run_dir.join("config.toml");
     std::fs::write(&config_path, toml::to_string_pretty(&cfg)?)
@@ -388,11 +394,11 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     }
     let bus = open_bus(&cfg.run.bus, &BusOptions::default())
         .with_context(|| format!("opening CAN bus `{}` to watch it", cfg.run.bus))?;
-    let candump_path = cfg.run.candump.then(|| {
-        opts.candump
-            .clone()
-            .unwrap_or_else(|| run_dir.with_extension("candump"))
-    });
+    let candump_path = match (cfg.run.candump, &opts.candump) {
+        (false, _) => None,
+        (true, Some(p)) => Some(absolute(p.clone())?),
+        (true, None) => Some(run_dir.with_extension("candump")),
+    };
     let watcher = CanWatcher::start(bus, &candump_iface(&cfg.run.bus), candump_path.as_deref())
         .with_context(|| match &candump_path {
             Some(p) => format!("starting the CAN log {}", p.display()),
@@ -400,10 +406,10 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         })?;
 
     // The logger first, so that it sees the nodes' first samples.
-    let rrd_path = opts
-        .rrd
-        .clone()
-        .unwrap_or_else(|| run_dir.with_extension("rrd"));
+    let rrd_path = match &opts.rrd {
+        Some(p) => absolute(p.clone())?,
+        None => run_dir.with_extension("rrd"),
+    };
     let mut logger = if cfg.run.logger && !opts.no_logger {
         spawn_logger(
             &exe,

@@ -89,9 +89,14 @@ fn check_candump(doc: &Value, dir: &std::path::Path) {
     let path = doc["candump"]
         .as_str()
         .unwrap_or_else(|| panic!("no candump in the summary: {doc}"));
-    // Relative to the run's working directory.
-    let text =
-        std::fs::read_to_string(dir.join(path)).unwrap_or_else(|e| panic!("reading {path}: {e}"));
+    // Absolute, in the run's working directory (as getcwd(3) names it: symlinks resolved).
+    let cwd = dir.canonicalize().expect("the run's directory");
+    assert!(
+        std::path::Path::new(path).is_absolute() && std::path::Path::new(path).starts_with(&cwd),
+        "{path} is not absolute under {}",
+        cwd.display()
+    );
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {path}: {e}"));
     let lines = read_log(text.as_bytes()).unwrap_or_else(|e| panic!("{path}: {e}"));
     assert_eq!(
         lines.len() as u64,

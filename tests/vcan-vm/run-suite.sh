@@ -328,7 +328,11 @@ PY
 replay_candump() {
     local dir=$1 out=$2 log replayed rp sockets
     log=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["candump"] or "")' "$out")
-    [ -n "$log" ] && log="$dir/$log"
+    # The summary names it by its absolute path (a relative one is the run directory's).
+    case $log in
+    /* | '') ;;
+    *) log="$dir/$log" ;;
+    esac
     [ -s "$log" ] || {
         note "valhil run wrote no candump log (summary: candump = '$log')"
         return 1
