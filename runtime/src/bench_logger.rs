@@ -87,10 +87,9 @@ fn one_run(
 ) -> Result<LoggerRun> {
     let rrd = dir.join(format!("run{i}.rrd"));
     let mut cmd = Command::new(exe);
+    cmd.arg("run");
     if let Some(c) = config {
-        cmd.arg("run").arg("--config").arg(c);
-    } else {
-        cmd.arg("run");
+        cmd.arg("--config").arg(c);
     }
     // A bus of its own: another simulated run on the machine must not share it.
     let bus = format!("shm:benchlog{}", std::process::id());
