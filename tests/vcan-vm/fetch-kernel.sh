@@ -106,13 +106,13 @@ else
     # cannot write there, which is harmless.
     (cd "$work" && apt-get download -q "$pkg" 2>&1 | grep -v 'unsandboxed as root' >&2) ||
         die "apt-get download $pkg failed"
-    deb=$(find "$work" -maxdepth 1 -name '*.deb' | head -1)
+    deb=$(find "$work" -maxdepth 1 -name '*.deb' -print -quit)
     [ -n "$deb" ] || die "apt-get download $pkg produced no .deb"
 fi
 
 log "unpacking $(basename "$deb")"
 dpkg-deb -x "$deb" "$work/root"
-vmlinuz=$(find "$work/root/boot" -maxdepth 1 -name 'vmlinuz-*' | head -1)
+vmlinuz=$(find "$work/root/boot" -maxdepth 1 -name 'vmlinuz-*' -print -quit)
 [ -n "$vmlinuz" ] || die "no /boot/vmlinuz-* in $deb"
 version=${vmlinuz##*/vmlinuz-}
 [ -d "$work/root/lib/modules/$version" ] || die "no /lib/modules/$version in $deb"

@@ -63,7 +63,7 @@ if [ -z "$rerun" ]; then
 fi
 [ -n "$rerun" ] && [ -x "$rerun" ] ||
     die "no rerun CLI: pip install rerun-sdk==0.36.3 (tests/requirements.txt), or set VALHIL_RERUN"
-version=$("$rerun" --version 2>/dev/null | awk '{print $2; exit}')
+version=$("$rerun" --version 2>/dev/null | awk 'NR == 1 {print $2}')
 [ "$version" = 0.36.3 ] ||
     printf 'screenshot.sh: warning: %s is rerun %s; the logger writes 0.36.3\n' "$rerun" "${version:-?}" >&2
 # The pip `rerun` is a Python entry point: its interpreter has rerun-sdk (ViewerClient) and
@@ -74,7 +74,9 @@ python=$(dirname "$rerun")/python
     die "$python lacks rerun-sdk/Pillow: use the rerun of a pip install rerun-sdk==0.36.3"
 
 ldconfig=$(command -v ldconfig || echo /sbin/ldconfig)
-if [ -x "$ldconfig" ] && ! "$ldconfig" -p | grep -q 'libvulkan\.so\.1'; then
+# grep without -q: under pipefail, a grep that quits at the first match can kill ldconfig
+# with SIGPIPE and fail the pipeline although the library is there.
+if [ -x "$ldconfig" ] && ! "$ldconfig" -p | grep 'libvulkan\.so\.1' >/dev/null; then
     die "no Vulkan loader (libvulkan.so.1): apt-get install --no-install-recommends libvulkan1 mesa-vulkan-drivers"
 fi
 icds=$(ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json 2>/dev/null || true)
