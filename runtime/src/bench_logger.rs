@@ -1,11 +1,11 @@
 //! `valhil bench logger`: what recording a run costs the real-time loops.
 //!
-//! **Scheme: paired runs in ABBA order.** The logger is a process of its own, so "on" and
-//! "off" cannot share one run; instead whole `valhil run`s of the same length fly the same
+//! **Scheme: paired runs in ABBA order.** Whole `valhil run`s of the same length fly the same
 //! mission, alternately without and with the logger (off, on, on, off, off, on, …) so that
 //! neither always goes first and a drift in the machine's load falls on both. Each pair gives
 //! the ratio of the control loop's wake-jitter p99 with the logger to without it (target:
-//! at most 1.1); the bench reports every pair, the median ratio and, from the runs with the
+//! at most 1.1; each run's figure is its summary's, the p99 over the loop's last 1000 ticks,
+//! so one second at 1 kHz); the bench reports every pair, the median ratio and, from the runs with the
 //! logger, its sustained throughput (samples per second of busy time) and how busy it was.
 //!
 //! Without real-time priority the loops share the CPUs with everything else on the machine
@@ -13,6 +13,13 @@
 //! loops under `SCHED_FIFO` at priority N (`[run.realtime.<node>] sched_fifo_priority`), the
 //! way a companion computer runs them, so the logger (nice 10, normal scheduler) can only
 //! take time the loops leave.
+//!
+//! **Scheme `--same-run`: phases of one run.** One `valhil run` flies (the mission holding at
+//! its last waypoint), and the bench starts and stops `valhil-logger` between phases of a few
+//! seconds, in ABBA order, reading the control loop's health as it goes: each phase's figure is
+//! the median of the loop's per-window p99 (non-overlapping windows of its last 1000 ticks,
+//! 1 s at 1 kHz) inside the phase. Neighbouring phases share the run and the minute, so this
+//! comparison is the less noisy of the two.
 //!
 //! The bench prints figures only; no test asserts a time.
 
@@ -278,9 +285,337 @@ impl LoggerBench {
     }
 }
 
+// ---- The same-run scheme ----------------------------------------------------------------
+
+/// One phase of the same-run bench: the logger on or off for `phase_s`.
+#[derive(Debug, Clone, Serialize)]
+pub struct SameRunPhase {
+    /// The logger recorded during this phase.
+    pub logger: bool,
+    /// Non-overlapping health windows of the control loop wholly inside the phase.
+    pub windows: usize,
+    /// Median over those windows of the control loop's wake-jitter p99 (µs).
+    pub control_jitter_p99_us: f64,
+    /// Deadline misses of the control loop during the phase.
+    pub misses: u64,
+}
+
+/// The same-run bench's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct SameRunBench {
+    /// Length of each phase (s).
+    pub phase_s: f64,
+    /// The control loop's health window (s): each jitter p99 is over this many seconds.
+    pub window_s: f64,
+    /// Every phase, in the order flown.
+    pub phases: Vec<SameRunPhase>,
+    /// Per pair of neighbouring phases: control jitter p99 with the logger / without.
+    pub pair_ratios: Vec<f64>,
+    /// Median of the pair ratios (target ≤ 1.1).
+    pub median_ratio: f64,
+    /// Median window p99 over every window with the logger / over every window without.
+    pub pooled_ratio: f64,
+    /// Samples the logger recorded, all phases.
+    pub logger_samples: u64,
+    /// Samples it lost, all phases.
+    pub logger_lost_samples: u64,
+    /// The loops' `SCHED_FIFO` priority (`None`: the normal scheduler).
+    pub sched_fifo_priority: Option<u8>,
+}
+
+/// The same-run bench's config: the built-in run config on a prefix and bus of its own, the
+/// mission holding at its last waypoint for `hold_s`, optionally the loops under SCHED_FIFO.
+fn same_run_config(tag: &str, hold_s: f64, fifo: Option<u8>) -> Result<crate::config::Config> {
+    let mut cfg = match fifo {
+        Some(p) => crate::config::Config::from_toml_str(&fifo_config(p)?, "bench.toml")?,
+        None => crate::config::Config::from_toml_str(crate::run::SIM_TOML, "deploy/sim.toml")?,
+    };
+    cfg.run.prefix = tag.to_string();
+    cfg.run.bus = format!("shm:{tag}");
+    cfg.mission.hold_s = hold_s;
+    Ok(cfg)
+}
+
+/// Kills a child on drop (the bench's run and logger must not outlive an error).
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn sigterm(child: &std::process::Child) {
+    if let Ok(pid) = i32::try_from(child.id()) {
+        // SAFETY: kill(2) with a child's pid and SIGTERM has no memory effects.
+        unsafe {
+            libc::kill(pid, libc::SIGTERM);
+        }
+    }
+}
+
+/// Flies one `valhil run` (with `exe`) of `phases` phases of `phase_s` each, and starts and
+/// stops `valhil-logger` (next to `exe`) between them in ABBA order (off, on, on, off, …),
+/// reading the control loop's health as the run goes: the phases share the run, so a change
+/// in the machine's load falls on neighbouring phases alike.
+///
+/// Each phase's figure is the median, over the control loop's non-overlapping health windows
+/// (its last [`DEFAULT_WINDOW`](crate::rtloop::DEFAULT_WINDOW) ticks) that lie wholly inside
+/// it, of the window's wake-jitter p99; a logger's start (until it is subscribed) and stop
+/// (until it has finished its file) fall between phases.
+pub fn bench_logger_same_run(
+    exe: &Path,
+    dir: &Path,
+    phases: usize,
+    phase_s: f64,
+    fifo: Option<u8>,
+) -> Result<SameRunBench> {
+    use crate::samples::{LoopHealth, NodeId, now_ns};
+    use crate::services::{ServiceSet, Stream};
+    use std::io::{BufRead, BufReader};
+    use std::process::Stdio;
+    use std::time::{Duration, Instant};
+
+    anyhow::ensure!(phases >= 2, "--phases {phases}: at least 2");
+    anyhow::ensure!(
+        phase_s.is_finite() && phase_s >= 3.0,
+        "--phase-s {phase_s}: at least 3 s"
+    );
+    let logger_bin = exe.with_file_name("valhil-logger");
+    anyhow::ensure!(
+        logger_bin.exists(),
+        "{} not found: build it with `cargo build --release --bins`",
+        logger_bin.display()
+    );
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let tag = format!("benchsr{}", std::process::id());
+    // The run outlasts the phases (the take-off and each logger start and stop come on top);
+    // the bench stops it when they are done.
+    let total_s = phases as f64 * (phase_s + 5.0) + 60.0;
+    let cfg = same_run_config(&tag, total_s, fifo)?;
+    let config = dir.join("bench.toml");
+    std::fs::write(&config, toml::to_string(&cfg)?)
+        .with_context(|| format!("writing {}", config.display()))?;
+    let window_ns = (crate::rtloop::DEFAULT_WINDOW as f64 * 1e9 / cfg.run.rates.control_hz) as u64;
+
+    let services = ServiceSet::builder()
+        .prefix(&tag)
+        .node_name("bench-logger")
+        .subscriber_buffer(512)
+        .build()
+        .context("opening the run's services")?;
+    let mut health = services.subscriber::<LoopHealth>(Stream::Health(NodeId::Control))?;
+    let run_log = dir.join("run.log");
+    let mut run = KillOnDrop(
+        Command::new(exe)
+            .arg("run")
+            .arg("--config")
+            .arg(&config)
+            .args(["--no-logger", "--json", "--duration", &total_s.to_string()])
+            .current_dir(dir)
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&run_log).context("creating run.log")?)
+            .spawn()
+            .context("spawning valhil run")?,
+    );
+    let run_failed = |what: &str| {
+        let log = std::fs::read_to_string(&run_log).unwrap_or_default();
+        anyhow::anyhow!("valhil run {what}; its stderr:\n{log}")
+    };
+
+    // Flying: health flows.
+    let t0 = Instant::now();
+    let mut last: Option<LoopHealth> = None;
+    while last.is_none() {
+        anyhow::ensure!(
+            run.0.try_wait()?.is_none(),
+            run_failed("ended before its control loop reported")
+        );
+        anyhow::ensure!(
+            t0.elapsed() < Duration::from_secs(60),
+            run_failed("sent no control-loop health in 60 s")
+        );
+        health.drain(|h| last = Some(*h))?;
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    let mut out = Vec::new();
+    let (mut logger_samples, mut logger_lost) = (0u64, 0u64);
+    for p in 0..phases {
+        // ABBA: off, on, on, off, off, on, …
+        let logger_on = matches!(p % 4, 1 | 2);
+        let mut logger = if logger_on {
+            let mut child = KillOnDrop(
+                Command::new(&logger_bin)
+                    .args(["--prefix", &tag, "--ready", "--json", "--config"])
+                    .arg(&config)
+                    .arg("--rrd")
+                    .arg(dir.join(format!("phase{p}.rrd")))
+                    .stdout(Stdio::piped())
+                    .spawn()
+                    .context("spawning valhil-logger")?,
+            );
+            let stdout = child.0.stdout.take().context("the logger's stdout")?;
+            let mut lines = BufReader::new(stdout).lines();
+            let first = lines.next().transpose()?;
+            anyhow::ensure!(
+                first.as_deref() == Some("ready"),
+                "valhil-logger did not report ready ({first:?})"
+            );
+            Some((child, lines))
+        } else {
+            None
+        };
+        // What came before the phase is not its own.
+        health.drain(|h| last = Some(*h))?;
+        let start_ns = now_ns();
+        let misses_before = last.map_or(0, |h| h.deadline_misses);
+        let end_ns = start_ns + (phase_s * 1e9) as u64;
+        let mut p99s = Vec::new();
+        let mut next_window_ns = start_ns + window_ns;
+        while now_ns() < end_ns {
+            anyhow::ensure!(run.0.try_wait()?.is_none(), run_failed("ended early"));
+            health.drain(|h| {
+                // A window wholly inside the phase and after the previous one.
+                if h.timestamp_ns >= next_window_ns && h.timestamp_ns <= end_ns {
+                    p99s.push(h.jitter.p99_ns as f64 / 1000.0);
+                    next_window_ns = h.timestamp_ns + window_ns;
+                }
+                last = Some(*h);
+            })?;
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        if let Some((child, lines)) = logger.take() {
+            sigterm(&child.0);
+            let report = lines
+                .map_while(Result::ok)
+                .find_map(|l| serde_json::from_str::<serde_json::Value>(&l).ok());
+            if let Some(r) = report {
+                logger_samples += r["samples"].as_u64().unwrap_or(0);
+                logger_lost += r["lost"].as_u64().unwrap_or(0);
+            }
+            drop(child);
+        }
+        let misses_after = last.map_or(0, |h| h.deadline_misses);
+        let phase = SameRunPhase {
+            logger: logger_on,
+            windows: p99s.len(),
+            control_jitter_p99_us: median(&p99s),
+            misses: misses_after.saturating_sub(misses_before),
+        };
+        eprintln!(
+            "bench logger: phase {} (logger {}): control jitter p99 {:.1} us (median of {} windows), {} misses",
+            p + 1,
+            if logger_on { "on" } else { "off" },
+            phase.control_jitter_p99_us,
+            phase.windows,
+            phase.misses
+        );
+        out.push((phase, p99s));
+    }
+    sigterm(&run.0);
+    let status = run.0.wait()?;
+    anyhow::ensure!(
+        status.success(),
+        run_failed(&format!("exited with {status}"))
+    );
+
+    let pair_ratios: Vec<f64> = out
+        .chunks_exact(2)
+        .filter_map(|pair| {
+            let on = pair.iter().find(|(p, _)| p.logger)?;
+            let off = pair.iter().find(|(p, _)| !p.logger)?;
+            Some(on.0.control_jitter_p99_us / off.0.control_jitter_p99_us)
+        })
+        .collect();
+    let pooled = |logger: bool| {
+        let all: Vec<f64> = out
+            .iter()
+            .filter(|(p, _)| p.logger == logger)
+            .flat_map(|(_, w)| w.iter().copied())
+            .collect();
+        median(&all)
+    };
+    Ok(SameRunBench {
+        phase_s,
+        window_s: window_ns as f64 / 1e9,
+        median_ratio: median(&pair_ratios),
+        pooled_ratio: pooled(true) / pooled(false),
+        pair_ratios,
+        phases: out.into_iter().map(|(p, _)| p).collect(),
+        logger_samples,
+        logger_lost_samples: logger_lost,
+        sched_fifo_priority: fifo,
+    })
+}
+
+impl SameRunBench {
+    /// A readable report.
+    pub fn render(&self) -> String {
+        let mut s = format!(
+            "one valhil run, the Rerun logger started and stopped between {} s phases (ABBA), loops {}\n{:>5} {:>7} {:>8} {:>16} {:>7}\n",
+            self.phase_s,
+            self.sched_fifo_priority.map_or_else(
+                || "at the normal scheduler".to_string(),
+                |p| format!("under SCHED_FIFO {p}")
+            ),
+            "phase",
+            "logger",
+            "windows",
+            "control_p99_us",
+            "misses"
+        );
+        for (i, p) in self.phases.iter().enumerate() {
+            let _ = writeln!(
+                s,
+                "{:>5} {:>7} {:>8} {:>16.1} {:>7}",
+                i + 1,
+                if p.logger { "on" } else { "off" },
+                p.windows,
+                p.control_jitter_p99_us,
+                p.misses
+            );
+        }
+        let ratios: Vec<String> = self.pair_ratios.iter().map(|r| format!("{r:.2}")).collect();
+        let _ = writeln!(
+            s,
+            "control jitter p99 (per {:.1} s window), logger on / off, per pair: {}; median {:.2}, pooled {:.2} (target <= 1.1)",
+            self.window_s,
+            ratios.join(", "),
+            self.median_ratio,
+            self.pooled_ratio
+        );
+        let _ = writeln!(
+            s,
+            "the logger recorded {} samples, lost {}",
+            self.logger_samples, self.logger_lost_samples
+        );
+        s
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::{fifo_config, median};
+    use super::{fifo_config, median, same_run_config};
+
+    #[test]
+    fn same_run_config_has_its_own_bus_and_a_long_hold() {
+        let cfg = same_run_config("benchsr7", 300.0, None).unwrap();
+        assert_eq!(cfg.run.prefix, "benchsr7");
+        assert_eq!(cfg.run.bus, "shm:benchsr7");
+        assert_eq!(cfg.mission.hold_s, 300.0);
+        assert_eq!(cfg.run.realtime.control.sched_fifo_priority, None);
+        let cfg = same_run_config("benchsr7", 300.0, Some(30)).unwrap();
+        assert_eq!(cfg.run.realtime.control.sched_fifo_priority, Some(30));
+        assert_eq!(cfg.run.bus, "shm:benchsr7");
+        // It reads back as a run config (what `valhil run --config` does with it).
+        let text = toml::to_string(&cfg).unwrap();
+        assert_eq!(
+            crate::config::Config::from_toml_str(&text, "bench.toml").unwrap(),
+            cfg
+        );
+    }
 
     #[test]
     fn fifo_config_sets_every_loop_and_refuses_bad_priorities() {

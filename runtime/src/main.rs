@@ -193,6 +193,15 @@ enum BenchWhat {
         /// scheduler), as on a companion computer; needs CAP_SYS_NICE or root.
         #[arg(long, default_value_t = 0)]
         fifo: u8,
+        /// One run instead of pairs: the logger started and stopped between phases of it.
+        #[arg(long)]
+        same_run: bool,
+        /// With --same-run: phases (ABBA: off, on, on, off, ...).
+        #[arg(long, default_value_t = 8)]
+        phases: usize,
+        /// With --same-run: length of each phase (s).
+        #[arg(long, default_value_t = 10.0)]
+        phase_s: f64,
     },
     /// Closed-loop steps per second on one thread, and the default sweep's wall time.
     Sim {
@@ -384,17 +393,29 @@ fn main() -> Result<()> {
                 pairs,
                 duration_s,
                 fifo,
+                same_run,
+                phases,
+                phase_s,
             } => {
                 let exe = std::env::current_exe().context("finding this program's path")?;
                 let dir = std::env::temp_dir()
                     .join(format!("valhil-bench-logger-{}", std::process::id()));
-                let r = valhil_runtime::bench_logger::bench_logger(
-                    &exe,
-                    &dir,
-                    pairs,
-                    duration_s,
-                    (fifo > 0).then_some(fifo),
-                );
+                let fifo = (fifo > 0).then_some(fifo);
+                if same_run {
+                    let r = valhil_runtime::bench_logger::bench_logger_same_run(
+                        &exe, &dir, phases, phase_s, fifo,
+                    );
+                    let _ = std::fs::remove_dir_all(&dir);
+                    let r = r?;
+                    if common.json {
+                        println!("{}", serde_json::to_string_pretty(&r)?);
+                    } else {
+                        print!("{}", r.render());
+                    }
+                    return Ok(());
+                }
+                let r =
+                    valhil_runtime::bench_logger::bench_logger(&exe, &dir, pairs, duration_s, fifo);
                 let _ = std::fs::remove_dir_all(&dir);
                 let r = r?;
                 if common.json {
