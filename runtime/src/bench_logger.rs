@@ -346,15 +346,6 @@ impl Drop for KillOnDrop {
     }
 }
 
-fn sigterm(child: &std::process::Child) {
-    if let Ok(pid) = i32::try_from(child.id()) {
-        // SAFETY: kill(2) with a child's pid and SIGTERM has no memory effects.
-        unsafe {
-            libc::kill(pid, libc::SIGTERM);
-        }
-    }
-}
-
 /// Flies one `valhil run` (with `exe`) of `phases` phases of `phase_s` each, and starts and
 /// stops `valhil-logger` (next to `exe`) between them in ABBA order (off, on, on, off, …),
 /// reading the control loop's health as the run goes: the phases share the run, so a change
@@ -487,7 +478,7 @@ pub fn bench_logger_same_run(
             std::thread::sleep(Duration::from_millis(50));
         }
         if let Some((child, lines)) = logger.take() {
-            sigterm(&child.0);
+            crate::run::terminate(&child.0);
             let report = lines
                 .map_while(Result::ok)
                 .find_map(|l| serde_json::from_str::<serde_json::Value>(&l).ok());
@@ -514,7 +505,7 @@ pub fn bench_logger_same_run(
         );
         out.push((phase, p99s));
     }
-    sigterm(&run.0);
+    crate::run::terminate(&run.0);
     let status = run.0.wait()?;
     anyhow::ensure!(
         status.success(),

@@ -336,6 +336,20 @@ fn stop_flag() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
     Ok(stop)
 }
 
+/// Prints a bench's or a tool's result: as pretty JSON with `--json`, else as `render` writes it.
+fn print_report<T: serde::Serialize>(
+    json: bool,
+    r: &T,
+    render: impl FnOnce(&T) -> String,
+) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(r)?);
+    } else {
+        print!("{}", render(r));
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     // iceoryx2 warns on every start that it found no config file; only errors matter here
     // (IOX2_LOG_LEVEL still overrides).
@@ -363,12 +377,7 @@ fn main() -> Result<()> {
                     ..Default::default()
                 };
                 let r = valhil_runtime::bench_ipc::bench_ipc(&cfg)?;
-                if common.json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    print!("{}", r.render());
-                }
-                Ok(())
+                print_report(common.json, &r, |r| r.render())
             }
             BenchWhat::Loop {
                 common,
@@ -381,12 +390,7 @@ fn main() -> Result<()> {
                     opts.rt.sched_fifo_priority = Some(fifo);
                 }
                 let r = valhil_runtime::bench_loop::bench_loop(rate_hz, duration_s, &opts)?;
-                if common.json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    print!("{}", r.render());
-                }
-                Ok(())
+                print_report(common.json, &r, |r| r.render())
             }
             BenchWhat::Logger {
                 common,
@@ -407,23 +411,13 @@ fn main() -> Result<()> {
                     );
                     let _ = std::fs::remove_dir_all(&dir);
                     let r = r?;
-                    if common.json {
-                        println!("{}", serde_json::to_string_pretty(&r)?);
-                    } else {
-                        print!("{}", r.render());
-                    }
-                    return Ok(());
+                    return print_report(common.json, &r, |r| r.render());
                 }
                 let r =
                     valhil_runtime::bench_logger::bench_logger(&exe, &dir, pairs, duration_s, fifo);
                 let _ = std::fs::remove_dir_all(&dir);
                 let r = r?;
-                if common.json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    print!("{}", r.render());
-                }
-                Ok(())
+                print_report(common.json, &r, |r| r.render())
             }
             BenchWhat::Sim { common, steps } => {
                 let cfg = load_config(&common.config)?;
@@ -460,12 +454,7 @@ fn main() -> Result<()> {
                 ..Default::default()
             };
             let r = valhil_runtime::tune::tune(&cfg, &settings, threads(None))?;
-            if common.json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                print!("{}", r.render());
-            }
-            Ok(())
+            print_report(common.json, &r, |r| r.render())
         }
         Command::Run {
             config,

@@ -306,7 +306,8 @@ fn spawn_logger(
     }
 }
 
-fn terminate(child: &mut Child) {
+/// Sends SIGTERM to `child` (a clean stop: the nodes and the logger finish on it).
+pub(crate) fn terminate(child: &Child) {
     if let Ok(pid) = i32::try_from(child.id()) {
         // SAFETY: kill(2) with a child's pid and SIGTERM has no memory effects.
         unsafe {
@@ -434,7 +435,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     }
     if watcher.esc_commands() > 0 {
         if let Some(mut l) = logger.take() {
-            terminate(&mut l.child);
+            terminate(&l.child);
             wait_or_kill(&mut l.child, Duration::from_secs(5));
         }
         anyhow::bail!(
@@ -620,7 +621,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let duration_s = t0.elapsed().as_secs_f64();
     // Stop every node and collect their last health.
     for p in &mut procs {
-        terminate(&mut p.child);
+        terminate(&p.child);
     }
     for p in &mut procs {
         wait_or_kill(&mut p.child, Duration::from_secs(5));
@@ -632,7 +633,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut logger_throughput = None;
     let mut logger_busy_pct = None;
     if let Some(mut l) = logger.take() {
-        terminate(&mut l.child);
+        terminate(&l.child);
         wait_or_kill(&mut l.child, Duration::from_secs(20));
         while let Ok(line) = l.lines.try_recv() {
             if let Ok(doc) = serde_json::from_str::<serde_json::Value>(&line) {
