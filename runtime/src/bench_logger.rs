@@ -465,7 +465,9 @@ pub fn bench_logger_same_run(
         let end_ns = start_ns + (phase_s * 1e9) as u64;
         let mut p99s = Vec::new();
         let mut next_window_ns = start_ns + window_ns;
-        while now_ns() < end_ns {
+        loop {
+            // One drain after the end too: samples stamped up to it count.
+            let done = now_ns() >= end_ns;
             anyhow::ensure!(run.0.try_wait()?.is_none(), run_failed("ended early"));
             health.drain(|h| {
                 // A window wholly inside the phase and after the previous one.
@@ -475,6 +477,9 @@ pub fn bench_logger_same_run(
                 }
                 last = Some(*h);
             })?;
+            if done {
+                break;
+            }
             std::thread::sleep(Duration::from_millis(50));
         }
         if let Some((child, lines)) = logger.take() {

@@ -522,3 +522,44 @@ fn experiment_recording_holds_both_airframes() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `valhil bench logger --same-run` flies one run and starts and stops the logger between
+/// its phases: off then on, each phase with its control-loop windows, the logger's samples
+/// counted and none lost. (The figures themselves are the bench's to report, not asserted.)
+#[test]
+fn bench_logger_same_run_alternates_the_logger_in_one_run() {
+    let _one = serial();
+    let dir = scratch("bench");
+    let out = Command::new(valhil_bin())
+        .args([
+            "bench",
+            "logger",
+            "--same-run",
+            "--phases",
+            "2",
+            "--phase-s",
+            "3",
+            "--json",
+        ])
+        .current_dir(&dir)
+        .output()
+        .expect("spawn valhil bench logger");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "bench failed: {stderr}");
+    let r: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"));
+    let phases = r["phases"].as_array().expect("phases");
+    assert_eq!(phases.len(), 2, "{r}");
+    assert_eq!(phases[0]["logger"], false, "{r}");
+    assert_eq!(phases[1]["logger"], true, "{r}");
+    for p in phases {
+        // A 3 s phase holds whole 1 s windows of the 1 kHz control loop (two, unless the
+        // machine delays the loop's health samples).
+        assert!(p["windows"].as_u64() >= Some(1), "{r}");
+        assert!(p["control_jitter_p99_us"].as_f64().is_some(), "{r}");
+    }
+    assert_eq!(r["pair_ratios"].as_array().map(Vec::len), Some(1), "{r}");
+    assert!(r["logger_samples"].as_u64() > Some(5_000), "{r}");
+    assert_eq!(r["logger_lost_samples"].as_u64(), Some(0), "{r}");
+    std::fs::remove_dir_all(&dir).ok();
+}
