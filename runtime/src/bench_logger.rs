@@ -14,8 +14,8 @@
 //! way a companion computer runs them, so the logger (nice 10, normal scheduler) can only
 //! take time the loops leave.
 //!
-//! **Scheme `--same-run`: phases of one run.** One `valhil run` flies (the mission holding at
-//! its last waypoint), and the bench starts and stops `valhil-logger` between phases of a few
+//! **Scheme `--same-run`: phases of one run.** One `valhil run` flies (the mission, then a
+//! hold at its last waypoint as long as the phases need), and the bench starts and stops `valhil-logger` between phases of a few
 //! seconds, in ABBA order, reading the control loop's health as it goes: each phase's figure is
 //! the median of the loop's per-window p99 (non-overlapping windows of its last 1000 ticks,
 //! 1 s at 1 kHz) inside the phase. Neighbouring phases share the run and the minute, so this
