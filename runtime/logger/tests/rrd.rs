@@ -75,6 +75,19 @@ fn valhil_bin() -> PathBuf {
     bin
 }
 
+/// Runs `valhil args` in `dir`, which must succeed and print one JSON document on stdout.
+fn valhil_json(args: &[&str], dir: &Path) -> Value {
+    let out = Command::new(valhil_bin())
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .unwrap_or_else(|e| panic!("spawn valhil {args:?}: {e}"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "valhil {args:?} failed: {stderr}");
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"))
+}
+
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("valhil-logger-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -347,26 +360,23 @@ fn valhil_run_records_every_stream() {
     let cli = rerun_cli();
     let dir = scratch("run");
     let rrd = dir.join("run.rrd");
-    let out = Command::new(valhil_bin())
-        .args([
+    let bus = format!("shm:logrun{}", std::process::id());
+    let rrd_arg = rrd.to_str().expect("a UTF-8 scratch path");
+    let summary = valhil_json(
+        &[
             "run",
             "--bus",
-            &format!("shm:logrun{}", std::process::id()),
+            &bus,
             "--duration",
             "8",
             "--payload-kg",
             "0",
             "--json",
             "--rrd",
-        ])
-        .arg(&rrd)
-        .current_dir(&dir)
-        .output()
-        .expect("spawn valhil run");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "valhil run failed: {stderr}");
-    let summary: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"));
+            rrd_arg,
+        ],
+        &dir,
+    );
     assert_eq!(
         summary["rrd"].as_str().map(PathBuf::from),
         Some(rrd.clone()),
@@ -446,8 +456,9 @@ fn experiment_recording_holds_both_airframes() {
     let cli = rerun_cli();
     let dir = scratch("experiment");
     let rrd = dir.join("tracking.rrd");
-    let out = Command::new(valhil_bin())
-        .args([
+    let rrd_arg = rrd.to_str().expect("a UTF-8 scratch path");
+    let doc = valhil_json(
+        &[
             "experiment",
             "payload-tracking",
             "--mass-kg",
@@ -456,15 +467,10 @@ fn experiment_recording_holds_both_airframes() {
             "--rrd-rate-hz",
             "20",
             "--rrd",
-        ])
-        .arg(&rrd)
-        .current_dir(&dir)
-        .output()
-        .expect("spawn valhil experiment");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "valhil experiment failed: {stderr}");
-    let doc: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("the experiment's JSON on stdout ({e}); stderr: {stderr}"));
+            rrd_arg,
+        ],
+        &dir,
+    );
     let runs = doc["payload_tracking"]["runs"]
         .as_array()
         .unwrap_or_else(|| panic!("{doc}"));
@@ -530,8 +536,8 @@ fn experiment_recording_holds_both_airframes() {
 fn bench_logger_same_run_alternates_the_logger_in_one_run() {
     let _one = serial();
     let dir = scratch("bench");
-    let out = Command::new(valhil_bin())
-        .args([
+    let r = valhil_json(
+        &[
             "bench",
             "logger",
             "--same-run",
@@ -540,14 +546,9 @@ fn bench_logger_same_run_alternates_the_logger_in_one_run() {
             "--phase-s",
             "3",
             "--json",
-        ])
-        .current_dir(&dir)
-        .output()
-        .expect("spawn valhil bench logger");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "bench failed: {stderr}");
-    let r: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"));
+        ],
+        &dir,
+    );
     let phases = r["phases"].as_array().expect("phases");
     assert_eq!(phases.len(), 2, "{r}");
     assert_eq!(phases[0]["logger"], false, "{r}");
