@@ -236,16 +236,21 @@ pub fn bench_logger(
     })
 }
 
+/// How the loops were scheduled, for a report's title.
+fn scheduler(fifo: Option<u8>) -> String {
+    fifo.map_or_else(
+        || "at the normal scheduler".to_string(),
+        |p| format!("under SCHED_FIFO {p}"),
+    )
+}
+
 impl LoggerBench {
     /// A readable report.
     pub fn render(&self) -> String {
         let mut s = format!(
             "valhil run with the Rerun logger against without, {} s runs in ABBA order, loops {}\n{:>4} {:>7} {:>16} {:>14} {:>7} {:>12} {:>15} {:>7} {:>9}\n",
             self.duration_s,
-            self.sched_fifo_priority.map_or_else(
-                || "at the normal scheduler".to_string(),
-                |p| format!("under SCHED_FIFO {p}")
-            ),
+            scheduler(self.sched_fifo_priority),
             "run",
             "logger",
             "control_p99_us",
@@ -552,10 +557,7 @@ impl SameRunBench {
         let mut s = format!(
             "one valhil run, the Rerun logger started and stopped between {} s phases (ABBA), loops {}\n{:>5} {:>7} {:>8} {:>16} {:>7}\n",
             self.phase_s,
-            self.sched_fifo_priority.map_or_else(
-                || "at the normal scheduler".to_string(),
-                |p| format!("under SCHED_FIFO {p}")
-            ),
+            scheduler(self.sched_fifo_priority),
             "phase",
             "logger",
             "windows",
