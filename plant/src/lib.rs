@@ -22,7 +22,7 @@ pub mod params;
 pub mod sensors;
 pub mod vehicle;
 
-pub use vehicle::{ActuatorDemand, Contact, Plant, PlantBuilder};
+pub use vehicle::{ActuatorDemand, Contact, Plant, PlantBuilder, Touchdown};
 
 /// The types most users need.
 pub mod prelude {

@@ -29,6 +29,17 @@ pub struct Contact {
     pub crashed: bool,
 }
 
+/// How the vehicle last touched down: what [`crate::params::GroundParams`] judged.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Touchdown {
+    /// Vertical speed at touchdown, positive downwards (m/s).
+    pub speed_m_s: f64,
+    /// Larger of |roll| and |pitch| at touchdown (rad).
+    pub tilt_rad: f64,
+    /// Simulated time of the touchdown (s).
+    pub time_s: f64,
+}
+
 /// Default integration step (s).
 pub const DEFAULT_DT_S: f64 = 0.001;
 
@@ -57,6 +68,7 @@ pub struct Plant {
     measurement: SensorReading,
     inputs: Inputs,
     contact: Contact,
+    touchdown: Option<Touchdown>,
 }
 
 /// Builds a [`Plant`]: where it starts and at which step.
@@ -129,6 +141,7 @@ impl PlantBuilder {
                 airborne_once: !on_ground,
                 crashed: false,
             },
+            touchdown: None,
             airframe: self.airframe,
             params: p,
         };
@@ -201,6 +214,11 @@ impl Plant {
             .x
             .abs()
             .max(self.state.euler_rad.y.abs());
+        self.touchdown = Some(Touchdown {
+            speed_m_s: -self.state.velocity_m_s.z,
+            tilt_rad: tilt,
+            time_s: self.time_s,
+        });
         if -self.state.velocity_m_s.z > g.crash_speed_m_s || tilt > g.crash_tilt_rad {
             self.contact.crashed = true;
         }
@@ -270,6 +288,11 @@ impl Plant {
     /// Ground contact.
     pub fn contact(&self) -> Contact {
         self.contact
+    }
+
+    /// The last touchdown (speed and tilt as judged for a crash); `None` before any.
+    pub fn last_touchdown(&self) -> Option<Touchdown> {
+        self.touchdown
     }
 
     /// The parameters.
@@ -343,10 +366,20 @@ mod tests {
             .hovering_at(10.0)
             .build()
             .unwrap();
+        assert_eq!(plant.last_touchdown(), None);
         for _ in 0..5000 {
             plant.step(&demand(0.0));
         }
         assert!(plant.contact().crashed);
+        // A 10 m fall, rotors spinning down: faster than the crash speed, at most the free
+        // fall's sqrt(2 g h), level.
+        let t = plant.last_touchdown().expect("touched down");
+        let free_fall = (2.0 * 9.81 * 10.0f64).sqrt();
+        assert!(
+            t.speed_m_s > 2.0 && t.speed_m_s <= free_fall + 1e-6,
+            "{t:?}"
+        );
+        assert!(t.tilt_rad.abs() < 1e-9 && t.time_s > 1.0, "{t:?}");
     }
 
     #[test]

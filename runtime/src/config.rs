@@ -169,7 +169,8 @@ pub struct RunConfig {
     pub bus: String,
     /// Run the simulated plant (the bench). Off on hardware.
     pub simulated_plant: bool,
-    /// Arm at start without `valhil arm`. Refused unless the plant is simulated.
+    /// Arm without `valhil arm`, as soon as the pre-arm checks pass. Refused unless the plant
+    /// is simulated and `bus` is virtual (`shm:<name>`, `loopback`, `vcan*`).
     pub auto_arm: bool,
     /// Actuator watchdog: failsafe when no fresh command arrives within this (s).
     pub watchdog_timeout_s: f64,
@@ -179,7 +180,8 @@ pub struct RunConfig {
     pub max_restarts: u32,
     /// Wait this long before restarting a dead node (s), so a crashing node cannot storm.
     pub restart_delay_s: f64,
-    /// End the run when the simulated plant crashes.
+    /// End the run when the simulated plant crashes. When false the run goes on to its end,
+    /// the crashed vehicle staying on the ground with its rotors stopped.
     pub stop_on_crash: bool,
     /// Record the run with `valhil-logger` (a Rerun `.rrd` file next to the run folder).
     pub logger: bool,
@@ -264,6 +266,15 @@ impl RunConfig {
                 "is refused unless the plant is simulated (run.simulated_plant = true)".into(),
             );
         }
+        if self.auto_arm && !is_virtual_bus(&self.bus) {
+            return bad(
+                "auto_arm",
+                format!(
+                    "auto-arm is refused on run.bus = `{}`: it is allowed only on virtual buses (shm:<name>, loopback, vcan*), where no real ESC can listen; set run.auto_arm = false and arm with `valhil arm --prefix <prefix>`",
+                    self.bus
+                ),
+            );
+        }
         if !(self.restart_delay_s.is_finite() && self.restart_delay_s >= 0.0) {
             return bad(
                 "restart_delay_s",
@@ -336,6 +347,20 @@ impl RunConfig {
         }
         Ok(())
     }
+}
+
+/// Whether `bus` names a virtual bus, where no real ESC can listen: the shared-memory bus
+/// (`shm:<name>`), the in-process loopback (`loopback`, `loopback:<name>`), or a SocketCAN
+/// `vcan*` interface. `run.auto_arm` is allowed only on these.
+///
+/// ```
+/// use valhil_runtime::config::is_virtual_bus;
+/// assert!(is_virtual_bus("shm:valhil") && is_virtual_bus("vcan0") && is_virtual_bus("loopback"));
+/// assert!(!is_virtual_bus("can0") && !is_virtual_bus("slcan0"));
+/// ```
+pub fn is_virtual_bus(bus: &str) -> bool {
+    let b = bus.trim();
+    b.starts_with("shm:") || b == "loopback" || b.starts_with("loopback:") || b.starts_with("vcan")
 }
 
 /// The whole configuration.
@@ -553,6 +578,15 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("run.auto_arm"), "{e}");
+        let e = Config::from_toml_str("[run]\nauto_arm = true\nbus = \"can0\"\n", "h.toml")
+            .unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("run.auto_arm") && msg.contains("run.bus") && msg.contains("valhil arm"),
+            "{msg}"
+        );
+        Config::from_toml_str("[run]\nauto_arm = false\nbus = \"can0\"\n", "h.toml").unwrap();
+        Config::from_toml_str("[run]\nauto_arm = true\nbus = \"vcan1\"\n", "h.toml").unwrap();
         let e = Config::from_toml_str("[run.tic]\nports = [\"a\", \"b\"]\n", "h.toml").unwrap_err();
         assert!(e.to_string().contains("run.tic.ports"), "{e}");
         let e = Config::from_toml_str("[run]\nprefix = \"a/b\"\n", "h.toml").unwrap_err();

@@ -33,8 +33,8 @@ use valhil_plant::params::Airframe;
 use valhil_plant::{ActuatorDemand, Plant};
 
 use crate::config::{Config, controller_airframe, vehicle_constants};
-use crate::rtloop::{FixedRateLoop, MissPolicy};
-use crate::safety::{FailsafeReason, Safety, SafetyEvent, SafetyState};
+use crate::rtloop::{FixedRateLoop, KernelRt, MissPolicy, RtConfig};
+use crate::safety::{FailsafeReason, PreArm, Safety, SafetyEvent, SafetyState, pre_arm_check};
 use crate::samples::{
     self, ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId,
     OperatorCommand, PlantTruth, SetpointSample, StateEstimate, operator_code,
@@ -80,6 +80,52 @@ pub fn run_mass_kg(cfg: &Config) -> f64 {
     cfg.plant.mass_kg + cfg.run.payload_kg
 }
 
+/// The largest total mass four rotors can lift at `w_max` (eq 13: `M g = 4 k_f w_max^2`), kg:
+/// 3.374 kg with the paper's parameters.
+///
+/// ```
+/// let p = valhil_plant::params::PlantParams::default();
+/// let m = valhil_runtime::nodes::max_liftable_mass_kg(&p);
+/// assert!((m - 3.374).abs() < 1e-3);
+/// ```
+pub fn max_liftable_mass_kg(p: &valhil_plant::params::PlantParams) -> f64 {
+    4.0 * p.thrust_coeff * p.omega_max_rad_s * p.omega_max_rad_s / p.gravity_m_s2
+}
+
+/// Why a run of `cfg`'s total mass cannot take off, with the numbers (eq 13 at `w_max`);
+/// `None` when the rotors can lift it.
+pub fn cannot_take_off(cfg: &Config) -> Option<String> {
+    let m = run_mass_kg(cfg);
+    let max = max_liftable_mass_kg(&cfg.plant);
+    let p = &cfg.plant;
+    (m.is_nan() || m > max).then(|| {
+        format!(
+            "{m:.2} kg ({:.2} kg vehicle + {:.2} kg payload) cannot take off: four rotors lift at most {max:.3} kg at w_max = {} rad/s (eq 13: 4 k_f w_max^2 / g, k_f = {} N s^2, g = {} m/s^2), so arming will be refused",
+            p.mass_kg, cfg.run.payload_kg, p.omega_max_rad_s, p.thrust_coeff, p.gravity_m_s2
+        )
+    })
+}
+
+/// The `[run.realtime.<node>]` table of `node`.
+pub fn realtime_config(cfg: &Config, node: NodeName) -> &RtConfig {
+    let rt = &cfg.run.realtime;
+    match node {
+        NodeName::Plant => &rt.plant,
+        NodeName::Sensors => &rt.sensors,
+        NodeName::Control => &rt.control,
+        NodeName::Actuators => &rt.actuators,
+    }
+}
+
+/// The priority of the actuators' Tic thread: one below the actuators loop's `SCHED_FIFO`
+/// priority (at least 1), so serial waits never preempt the loop that commands the ESCs;
+/// `None` (the thread keeps `SCHED_OTHER`) when the loop is not under `SCHED_FIFO`.
+pub fn tic_thread_priority(actuators: &RtConfig) -> Option<u8> {
+    actuators
+        .sched_fifo_priority
+        .map(|p| p.saturating_sub(1).max(1))
+}
+
 /// What every node needs: the config, the services and a stop flag.
 pub struct NodeContext {
     /// Resolved configuration.
@@ -90,6 +136,7 @@ pub struct NodeContext {
     pub stop: Arc<AtomicBool>,
     node: NodeId,
     events: crate::services::SamplePublisher<Event>,
+    rt: Option<KernelRt>,
 }
 
 impl NodeContext {
@@ -107,6 +154,7 @@ impl NodeContext {
             stop,
             node: node.id(),
             events,
+            rt: None,
         })
     }
 
@@ -125,7 +173,20 @@ impl NodeContext {
                 .services
                 .publisher::<LoopHealth>(Stream::Health(self.node))?,
             node: self.node,
+            rt: self.rt.clone(),
         })
+    }
+
+    /// Applies `[run.realtime.<node>]` on the calling thread, the one that runs the node's
+    /// loop (so the loop itself is built without a real-time request), and reads back what
+    /// the kernel reports. Under `strict`, a refused step is an error naming the key.
+    fn apply_realtime(&mut self, node: NodeName) -> Result<KernelRt> {
+        let rt = realtime_config(&self.cfg, node).clone();
+        rt.apply()
+            .with_context(|| format!("config key `run.realtime.{}`", node.name()))?;
+        let k = KernelRt::of_this_thread();
+        self.rt = Some(k.clone());
+        Ok(k)
     }
 
     fn fixed_loop(&self, rate_hz: f64) -> Result<FixedRateLoop> {
@@ -149,6 +210,7 @@ impl NodeContext {
 struct HealthPublisher {
     publisher: crate::services::SamplePublisher<LoopHealth>,
     node: NodeId,
+    rt: Option<KernelRt>,
 }
 
 impl HealthPublisher {
@@ -172,6 +234,10 @@ impl HealthPublisher {
             overruns: h.overruns,
             ticks: h.ticks,
             node: self.node.code(),
+            rt_mlocked: u8::from(self.rt.as_ref().is_some_and(KernelRt::mlocked)),
+            rt_policy: self.rt.as_ref().map_or(-1, |r| r.policy),
+            rt_priority: self.rt.as_ref().map_or(0, |r| r.priority),
+            rt_affinity_mask: self.rt.as_ref().map_or(0, KernelRt::affinity_mask),
             ..LoopHealth::default()
         };
         let _ = self.publisher.publish_stamped(s);
@@ -181,10 +247,21 @@ impl HealthPublisher {
 /// Runs `node` until its stop flag is set. `tic_port` overrides the Tic port (the plant's
 /// pty, passed by `valhil run`).
 pub fn run_node(ctx: &mut NodeContext, node: NodeName, tic_port: Option<String>) -> Result<()> {
+    let rt = match ctx.apply_realtime(node) {
+        Ok(rt) => rt,
+        Err(e) => {
+            ctx.event(
+                EventLevel::Error,
+                samples::event_code::NODE_STOP,
+                &format!("{} node failed: {e:#}", node.name()),
+            );
+            return Err(e);
+        }
+    };
     ctx.event(
         EventLevel::Info,
         samples::event_code::NODE_START,
-        &format!("{} node started", node.name()),
+        &format!("{} node started; {}", node.name(), rt.describe()),
     );
     let r = match node {
         NodeName::Plant => plant_node(ctx),
@@ -263,7 +340,12 @@ fn plant_node(ctx: &mut NodeContext) -> Result<()> {
                 error = Some(e.into());
                 return ControlFlow::Break(());
             }
-            let w_cmd = escs.commanded_rad_s(now);
+            // A crashed vehicle stays on the ground: its rotors are stopped.
+            let w_cmd = if crashed_reported {
+                [0.0; 4]
+            } else {
+                escs.commanded_rad_s(now)
+            };
             if let Some(t) = tics.as_mut() {
                 if let Err(e) = t.poll(now.saturating_sub(start_ns)) {
                     error = Some(anyhow::Error::new(e).context("serving the Tic pty"));
@@ -319,18 +401,21 @@ fn plant_node(ctx: &mut NodeContext) -> Result<()> {
             });
             if c.crashed && !crashed_reported {
                 crashed_reported = true;
+                let td = plant.last_touchdown().unwrap_or_default();
+                let g = params.ground;
+                ctx.event(
+                    EventLevel::Error,
+                    samples::event_code::CRASH,
+                    &format!(
+                        "plant crashed: touchdown {:.2} m/s, tilt {:.3} rad (limits {:.2} m/s, {:.3} rad)",
+                        td.speed_m_s, td.tilt_rad, g.crash_speed_m_s, g.crash_tilt_rad
+                    ),
+                );
             }
             ControlFlow::Continue(())
         },
         |h| hp.publish(h),
     )?;
-    if crashed_reported {
-        ctx.event(
-            EventLevel::Error,
-            samples::event_code::FAULT,
-            "the plant crashed",
-        );
-    }
     error.map_or(Ok(()), Err)
 }
 
@@ -522,6 +607,7 @@ impl TargetResend {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn tic_thread(
     ports: Vec<SharedPort<serialport::TTYPort>>,
     configs: Vec<TicDriverConfig>,
@@ -529,7 +615,15 @@ fn tic_thread(
     max_accel_m_s2: f64,
     shared: Arc<Mutex<TicShared>>,
     stop: Arc<AtomicBool>,
+    rt: RtConfig,
+    rt_report: std::sync::mpsc::Sender<String>,
 ) -> Result<()> {
+    // It inherited the actuators loop's scheduling; set its own (see `tic_thread_priority`).
+    if rt.sched_fifo_priority.is_some() {
+        rt.apply()
+            .context("config key `run.realtime.actuators` (the Tic thread)")?;
+    }
+    let _ = rt_report.send(KernelRt::of_this_thread().describe());
     let mut drivers = Vec::new();
     for (port, c) in ports.into_iter().zip(configs) {
         let mut d = TicDriver::new(port, c).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -624,9 +718,13 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
     let mut fb_pub = ctx
         .services
         .publisher::<ActuatorFeedback>(Stream::Feedback)?;
+    let mut state_sub = ctx.services.subscriber::<StateEstimate>(Stream::State)?;
     let neutral = cfg.plant.arms.nominal_m();
     let watchdog_ns = (cfg.run.watchdog_timeout_s * 1e9) as u64;
-    let mut safety = Safety::new(watchdog_ns, neutral);
+    let mut safety =
+        Safety::new(watchdog_ns, neutral).with_max_rotor_speed(cfg.plant.omega_max_rad_s);
+    let mass_kg = run_mass_kg(&cfg);
+    let max_liftable_kg = max_liftable_mass_kg(&cfg.plant);
     let val = cfg.run.airframe == Airframe::Val;
 
     // Tic boards: in a thread of their own, so serial waits never stall the loop.
@@ -648,6 +746,7 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
         ..TicShared::default()
     }));
     let mut tic_handle = None;
+    let (rt_tx, rt_rx) = std::sync::mpsc::channel::<String>();
     if val {
         anyhow::ensure!(
             port_paths.iter().all(|p| !p.is_empty()),
@@ -681,17 +780,24 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
             cfg.plant.stepper.max_speed_m_s,
             cfg.plant.stepper.max_accel_m_s2,
         );
+        let tic_rt = RtConfig {
+            sched_fifo_priority: tic_thread_priority(&cfg.run.realtime.actuators),
+            strict: cfg.run.realtime.actuators.strict,
+            ..RtConfig::default()
+        };
         tic_handle = Some(std::thread::spawn(move || {
-            tic_thread(ports, configs, vmax, amax, sh, st)
+            tic_thread(ports, configs, vmax, amax, sh, st, tic_rt, rt_tx)
         }));
     }
 
     let mut lp = ctx.fixed_loop(cfg.run.rates.actuators_hz)?;
     let start_ns = samples::now_ns();
     let mut last_seq: Option<u64> = None;
-    if cfg.run.auto_arm {
-        safety.arm(start_ns);
-    }
+    // Auto-arm is a standing request, granted at the first tick the pre-arm check passes (the
+    // ESCs need a moment to report); an operator's request is checked at its tick only.
+    let mut auto_arm_pending = cfg.run.auto_arm;
+    let mut last_refusal: Option<u32> = None;
+    let mut last_state: Option<StateEstimate> = None;
     let mut error: Option<anyhow::Error> = None;
     let mut hp = ctx.health_publisher()?;
     /// ESCs get this long to report before a missing status counts as lost (ns).
@@ -699,17 +805,24 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
     lp.run_with_health(
         |tick| {
             let now = tick.wake_ns;
+            if let Ok(msg) = rt_rx.try_recv() {
+                ctx.event(
+                    EventLevel::Info,
+                    samples::event_code::NODE_START,
+                    &format!("actuators Tic thread: {msg}"),
+                );
+            }
+            let mut operator_arm = false;
             let _ = op_sub.drain(|op| match op.command {
-                operator_code::ARM => safety.arm(now),
-                operator_code::DISARM => safety.disarm(),
+                operator_code::ARM => operator_arm = true,
+                operator_code::DISARM => {
+                    auto_arm_pending = false;
+                    safety.disarm();
+                }
                 _ => {}
             });
-            let cmd = cmd_sub.latest().ok().flatten().or(cmd_sub.last().copied());
-            if let Some(c) = &cmd
-                && last_seq != Some(c.sequence)
-            {
-                last_seq = Some(c.sequence);
-                safety.command_received(now);
+            if let Ok(Some(s)) = state_sub.latest() {
+                last_state = Some(s);
             }
             if let Err(e) = esc.tick(now) {
                 error = Some(e.into());
@@ -731,7 +844,50 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
                     }
                 }
             }
-            let (w, l) = cmd.map_or(([0.0; 4], [neutral; 4]), |c| (c.rotor_speed_rad_s, c.arm_m));
+            if (operator_arm || auto_arm_pending) && safety.state() != SafetyState::Armed {
+                let pre = PreArm {
+                    esc_alive: esc_health.map(|h| h.is_alive()),
+                    state_age_ns: last_state.map(|s| now.saturating_sub(s.timestamp_ns)),
+                    state_limit_ns: STATE_STALE_NS,
+                    tics: val.then(|| {
+                        std::array::from_fn(|i| (tics.faulted[i], tics.operation_state[i]))
+                    }),
+                    mass_kg,
+                    max_liftable_kg,
+                    w_max_rad_s: cfg.plant.omega_max_rad_s,
+                };
+                match pre_arm_check(&pre) {
+                    Ok(()) => {
+                        safety.arm(now);
+                        auto_arm_pending = false;
+                        last_refusal = None;
+                    }
+                    Err(r) => {
+                        // The operator hears every refusal; auto-arm tells each new reason once.
+                        if operator_arm || last_refusal != Some(r.code()) {
+                            let text = if operator_arm {
+                                format!("arming refused: {r}")
+                            } else {
+                                format!("auto-arm waiting: {r}")
+                            };
+                            ctx.event(EventLevel::Warn, samples::event_code::ARM_REFUSED, &text);
+                        }
+                        last_refusal = Some(r.code());
+                    }
+                }
+            }
+            // Only a command stamped after the arming instant reaches the ESCs: never the
+            // last one a dead or stopped controller left behind.
+            let cmd = cmd_sub.latest().ok().flatten().or(cmd_sub.last().copied());
+            let current = cmd.filter(|c| safety.passes(c.timestamp_ns));
+            if let Some(c) = &current
+                && last_seq != Some(c.sequence)
+            {
+                last_seq = Some(c.sequence);
+                safety.command_received(now);
+            }
+            let (w, l) =
+                current.map_or(([0.0; 4], [neutral; 4]), |c| (c.rotor_speed_rad_s, c.arm_m));
             let out = safety.output(now, &w, &l);
             if let Err(e) = esc.set_speeds(out.rotor_speed_rad_s, now) {
                 error = Some(e.into());

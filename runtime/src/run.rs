@@ -74,6 +74,23 @@ pub struct LoopSummary {
     pub jitter_p99_us: f64,
     /// Ticks run.
     pub ticks: u64,
+    /// The loop thread's real-time setup as the kernel reported it to the node
+    /// (`[run.realtime.<node>]` applied); `None` when the node did not say.
+    pub realtime: Option<RealtimeSummary>,
+}
+
+/// A loop thread's scheduling as the kernel reports it (`sched_getscheduler`,
+/// `sched_getparam`, `sched_getaffinity`, `VmLck`).
+#[derive(Debug, Clone, Serialize, Default, PartialEq, Eq)]
+pub struct RealtimeSummary {
+    /// `SCHED_OTHER`, `SCHED_FIFO`, ...
+    pub policy: String,
+    /// Priority (0 under `SCHED_OTHER`).
+    pub priority: i32,
+    /// CPUs the thread may run on (0..=63).
+    pub affinity: Vec<usize>,
+    /// The node's memory is locked (mlockall).
+    pub mlockall: bool,
 }
 
 /// What `valhil run` prints at the end.
@@ -342,6 +359,12 @@ fn collect_health(
                     misses: h.deadline_misses,
                     jitter_p99_us: h.jitter.p99_ns as f64 / 1000.0,
                     ticks: h.ticks,
+                    realtime: (h.rt_policy >= 0).then(|| RealtimeSummary {
+                        policy: crate::rtloop::sched_policy_name(h.rt_policy).to_string(),
+                        priority: h.rt_priority,
+                        affinity: crate::rtloop::cpus_of_mask(h.rt_affinity_mask),
+                        mlockall: h.rt_mlocked != 0,
+                    }),
                 },
             );
         }
@@ -352,6 +375,9 @@ fn collect_health(
 pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let cfg = resolve_config(opts)?;
     let prefix = cfg.run.prefix.clone();
+    if let Some(why) = crate::nodes::cannot_take_off(&cfg) {
+        eprintln!("valhil run: warning: {why}");
+    }
     // Absolute, so that the summary's paths name the files wherever it is read.
     let absolute =
         |p: PathBuf| std::path::absolute(&p).with_context(|| format!("resolving {}", p.display()));
@@ -605,12 +631,11 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             );
             let _ = std::io::stderr().flush();
         }
-        if stop.load(Ordering::SeqCst)
-            || done
-            || fatal.is_some()
-            || elapsed >= limit_s
-            || (crashed && elapsed > 1.0)
-        {
+        if crashed && cfg.run.stop_on_crash {
+            eprintln!("valhil run: the plant crashed, ending the run (run.stop_on_crash = true)");
+            break;
+        }
+        if stop.load(Ordering::SeqCst) || done || fatal.is_some() || elapsed >= limit_s {
             break;
         }
         std::thread::sleep(Duration::from_millis(20));
@@ -743,8 +768,21 @@ impl RunSummary {
         for n in names {
             let l = &self.loops[n];
             s += &format!(
-                "  {:<10} {:8.1} Hz  misses {:6}  jitter p99 {:8.1} us  ticks {}\n",
-                n, l.rate_hz, l.misses, l.jitter_p99_us, l.ticks
+                "  {:<10} {:8.1} Hz  misses {:6}  jitter p99 {:8.1} us  ticks {}{}\n",
+                n,
+                l.rate_hz,
+                l.misses,
+                l.jitter_p99_us,
+                l.ticks,
+                l.realtime.as_ref().map_or(String::new(), |r| format!(
+                    "  {}{}",
+                    r.policy,
+                    if r.priority > 0 {
+                        format!(" {}", r.priority)
+                    } else {
+                        String::new()
+                    }
+                ))
             );
         }
         s += &format!("  run folder: {}\n", self.run_dir.display());
@@ -781,6 +819,9 @@ pub fn operator(prefix: &str, arm: bool, timeout: Duration) -> Result<()> {
         .build()?;
     let mut publisher = services.publisher::<OperatorCommand>(Stream::Operator)?;
     let mut fb = services.subscriber::<ActuatorFeedback>(Stream::Feedback)?;
+    let mut events = services.subscriber::<Event>(Stream::Events)?;
+    // Refusals older than this request (the events' history) are not ours.
+    let asked_ns = crate::samples::now_ns();
     let t0 = Instant::now();
     let mut last_sent: Option<Instant> = None;
     while t0.elapsed() < timeout {
@@ -799,6 +840,20 @@ pub fn operator(prefix: &str, arm: bool, timeout: Duration) -> Result<()> {
             && (f.armed != 0) == arm
         {
             return Ok(());
+        }
+        let mut refused = None;
+        let _ = events.drain(|e| {
+            if arm
+                && e.code == crate::samples::event_code::ARM_REFUSED
+                && e.node_id() == NodeId::Actuators
+                && e.timestamp_ns >= asked_ns
+                && e.message().starts_with("arming refused")
+            {
+                refused = Some(e.message().to_string());
+            }
+        });
+        if let Some(why) = refused {
+            anyhow::bail!("run `{prefix}`: {why}");
         }
         std::thread::sleep(Duration::from_millis(10));
     }

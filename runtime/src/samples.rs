@@ -432,6 +432,16 @@ pub struct LoopHealth {
     pub ticks: u64,
     /// The loop's node ([`NodeId::code`]).
     pub node: u8,
+    /// 1 when the process's memory is locked (`VmLck` in `/proc/self/status` non-zero, as
+    /// after `mlockall`).
+    pub rt_mlocked: u8,
+    /// Scheduling policy of the loop thread as the kernel reports it (`sched_getscheduler`:
+    /// 0 `SCHED_OTHER`, 1 `SCHED_FIFO`, 2 `SCHED_RR`, ...; -1 unknown).
+    pub rt_policy: i32,
+    /// Its priority (`sched_getparam`).
+    pub rt_priority: i32,
+    /// The CPUs it may run on (`sched_getaffinity`): bit i set for CPU i, CPUs 0..=63.
+    pub rt_affinity_mask: u64,
 }
 impl_sample!(LoopHealth, Health);
 
@@ -507,6 +517,10 @@ pub mod event_code {
     pub const ARMED: u32 = 10;
     /// The vehicle was disarmed.
     pub const DISARMED: u32 = 11;
+    /// An arming request was refused by the pre-arm check (the text says why).
+    pub const ARM_REFUSED: u32 = 12;
+    /// The simulated plant crashed (the text gives the touchdown speed and tilt).
+    pub const CRASH: u32 = 33;
     /// Failsafe entered.
     pub const FAILSAFE: u32 = 20;
     /// Failsafe cleared.

@@ -136,6 +136,7 @@ fn every_sample_type_round_trips() {
             overruns: 0,
             ticks: 1234,
             node: NodeId::Control.code(),
+            ..LoopHealth::default()
         },
     );
     round_trip(

@@ -44,8 +44,8 @@ use serde::{Deserialize, Serialize};
 
 pub use clock::{Clock, MonotonicClock, monotonic_now_ns, monotonic_sleep_until};
 pub use rt::{
-    RtApplied, RtConfig, RtError, RtFailure, RtFailureKind, RtStep, current_affinity,
-    current_scheduler, current_timer_slack_ns,
+    KernelRt, RtApplied, RtConfig, RtError, RtFailure, RtFailureKind, RtStep, cpus_of_mask,
+    current_affinity, current_scheduler, current_timer_slack_ns, sched_policy_name,
 };
 pub use stats::{LoopHealth, LoopStats, nearest_rank, summarize};
 

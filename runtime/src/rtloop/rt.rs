@@ -362,3 +362,85 @@ pub fn current_scheduler() -> std::io::Result<(i32, i32)> {
         Ok((policy, param.sched_priority))
     }
 }
+
+/// The real-time state of the calling thread (and its process's memory lock) as the kernel
+/// reports it: what a node says it runs under, whatever was asked for.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct KernelRt {
+    /// `sched_getscheduler` of the thread (`libc::SCHED_OTHER`, `libc::SCHED_FIFO`, ...; -1
+    /// when the query failed).
+    pub policy: i32,
+    /// `sched_getparam` priority of the thread (0 under `SCHED_OTHER`).
+    pub priority: i32,
+    /// `sched_getaffinity` of the thread, ascending.
+    pub cpus: Vec<usize>,
+    /// Memory locked in the process (`VmLck` of `/proc/self/status`, kB); `None` when it
+    /// could not be read.
+    pub locked_kb: Option<u64>,
+}
+
+impl KernelRt {
+    /// Reads it for the calling thread.
+    pub fn of_this_thread() -> Self {
+        let (policy, priority) = current_scheduler().unwrap_or((-1, 0));
+        let locked_kb = std::fs::read_to_string("/proc/self/status")
+            .ok()
+            .and_then(|s| {
+                s.lines()
+                    .find_map(|l| l.strip_prefix("VmLck:"))
+                    .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            });
+        Self {
+            policy,
+            priority,
+            cpus: current_affinity().unwrap_or_default(),
+            locked_kb,
+        }
+    }
+
+    /// Whether the process's memory is locked (`VmLck` non-zero, as after `mlockall`).
+    pub fn mlocked(&self) -> bool {
+        self.locked_kb.is_some_and(|kb| kb > 0)
+    }
+
+    /// The CPUs 0..=63 as a bit mask (bit i for CPU i), as carried in a health sample.
+    pub fn affinity_mask(&self) -> u64 {
+        self.cpus
+            .iter()
+            .filter(|&&c| c < 64)
+            .fold(0u64, |m, &c| m | (1u64 << c))
+    }
+
+    /// E.g. `SCHED_FIFO 10, CPUs [0, 1], mlockall off`.
+    pub fn describe(&self) -> String {
+        let prio = if self.policy == libc::SCHED_FIFO || self.policy == libc::SCHED_RR {
+            format!(" {}", self.priority)
+        } else {
+            String::new()
+        };
+        format!(
+            "{}{prio}, CPUs {:?}, mlockall {}",
+            sched_policy_name(self.policy),
+            self.cpus,
+            if self.mlocked() { "on" } else { "off" }
+        )
+    }
+}
+
+/// The name of a scheduling policy as `sched_getscheduler` returns it (`SCHED_FIFO`, ...).
+pub fn sched_policy_name(policy: i32) -> &'static str {
+    match policy {
+        libc::SCHED_OTHER => "SCHED_OTHER",
+        libc::SCHED_FIFO => "SCHED_FIFO",
+        libc::SCHED_RR => "SCHED_RR",
+        libc::SCHED_BATCH => "SCHED_BATCH",
+        libc::SCHED_IDLE => "SCHED_IDLE",
+        6 => "SCHED_DEADLINE",
+        _ => "unknown",
+    }
+}
+
+/// The CPUs of a [`KernelRt::affinity_mask`], ascending.
+pub fn cpus_of_mask(mask: u64) -> Vec<usize> {
+    (0..64).filter(|&c| mask & (1u64 << c) != 0).collect()
+}
