@@ -544,6 +544,17 @@ fn realtime_priority_is_applied_to_the_control_loop() {
         (libc::SCHED_FIFO, 10),
         "{h:?}"
     );
+    let mut sensors_health = s
+        .subscriber::<valhil_runtime::samples::LoopHealth>(Stream::Health(NodeId::Sensors))
+        .unwrap();
+    let mut hs = None;
+    wait_for("the sensors loop's health", t0, &mut || {
+        if let Ok(Some(x)) = sensors_health.latest() {
+            hs = Some(x);
+        }
+        hs.is_some()
+    });
+    assert_eq!(hs.unwrap().rt_policy, libc::SCHED_OTHER);
     let (doc, log) = run.finish();
     let rt = &doc["loops"]["control"]["realtime"];
     assert_eq!(rt["policy"], "SCHED_FIFO", "{doc}\n{log}");
@@ -638,7 +649,7 @@ fn crash_run(
     let cfg = dir.join("crash.toml");
     std::fs::write(
         &cfg,
-        format!("[run]\nprefix = \"{prefix}\"\nstop_on_crash = {stop_on_crash}\n"),
+        format!("[run]\nprefix = \"{prefix}\"\nauto_arm = true\nstop_on_crash = {stop_on_crash}\n"),
     )
     .unwrap();
     let s = observer(&prefix);
