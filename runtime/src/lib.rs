@@ -9,6 +9,7 @@
 //! - [`nodes`]: the real-time nodes of a HIL run (plant, sensors, control, actuators).
 //! - [`run`]: `valhil run`, the supervisor of a HIL run.
 //! - [`safety`]: arming, the command watchdog and failsafe of the actuator node.
+//! - [`supervision`]: nodes stop with their supervisor; only its control node commands.
 //! - [`tune`]: the gain-tuning procedure applied to both airframes alike.
 //! - [`mod@bench`]: `valhil bench sim`.
 //! - [`rtloop`]: the fixed-rate loop on absolute deadlines, its statistics and real-time setup.
@@ -33,4 +34,5 @@ pub mod safety;
 pub mod samples;
 pub mod services;
 pub mod sim;
+pub mod supervision;
 pub mod tune;

@@ -501,8 +501,12 @@ fn main() -> Result<()> {
                 "no run prefix: pass --prefix or set run.prefix"
             );
             cfg.run.prefix = prefix.clone();
-            let mut ctx =
-                valhil_runtime::nodes::NodeContext::new(cfg, &prefix, name, stop_flag()?)?;
+            // The handler first, so that the SIGTERM of a dying supervisor stops the node
+            // cleanly (the actuators send zeros) instead of killing it.
+            let stop = stop_flag()?;
+            valhil_runtime::supervision::watch_supervisor(stop.clone())
+                .with_context(|| format!("the {} node of run `{prefix}`", name.name()))?;
+            let mut ctx = valhil_runtime::nodes::NodeContext::new(cfg, &prefix, name, stop)?;
             valhil_runtime::nodes::run_node(&mut ctx, name, tic_port)
         }
         Command::Arm { prefix } => {

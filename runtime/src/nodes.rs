@@ -398,6 +398,7 @@ fn control_node(ctx: &mut NodeContext) -> Result<()> {
         .services
         .subscriber::<ActuatorFeedback>(Stream::Feedback)?;
     let mut cmd_pub = ctx.services.publisher::<ActuatorCommand>(Stream::Command)?;
+    let (incarnation, incarnation_token) = crate::supervision::control_identity_from_env()?;
     let mut sp_pub = ctx.services.publisher::<SetpointSample>(Stream::Setpoint)?;
     let dt_s = 1.0 / cfg.run.rates.control_hz;
     let mut lp = ctx.fixed_loop(cfg.run.rates.control_hz)?;
@@ -450,6 +451,8 @@ fn control_node(ctx: &mut NodeContext) -> Result<()> {
                 arm_saturated: sat.arms.map(u8::from),
                 thrust_saturated: u8::from(sat.thrust),
                 torque_saturated: sat.torque.map(u8::from),
+                incarnation,
+                incarnation_token,
                 ..ActuatorCommand::default()
             });
             let _ = sp_pub.publish_stamped(SetpointSample {
@@ -529,6 +532,7 @@ fn tic_thread(
     max_accel_m_s2: f64,
     shared: Arc<Mutex<TicShared>>,
     stop: Arc<AtomicBool>,
+    neutral_m: f64,
 ) -> Result<()> {
     let mut drivers = Vec::new();
     for (port, c) in ports.into_iter().zip(configs) {
@@ -608,6 +612,10 @@ fn tic_thread(
         }
         ControlFlow::Continue(())
     })?;
+    // Stopped (Ctrl-C, SIGTERM, the supervisor gone): leave the arms at neutral.
+    for d in &mut drivers {
+        let _ = d.set_target_arm_m(neutral_m);
+    }
     Ok(())
 }
 
@@ -627,6 +635,7 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
     let neutral = cfg.plant.arms.nominal_m();
     let watchdog_ns = (cfg.run.watchdog_timeout_s * 1e9) as u64;
     let mut safety = Safety::new(watchdog_ns, neutral);
+    let mut guard = crate::supervision::CommandGuard::from_env()?;
     let val = cfg.run.airframe == Airframe::Val;
 
     // Tic boards: in a thread of their own, so serial waits never stall the loop.
@@ -682,13 +691,14 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
             cfg.plant.stepper.max_accel_m_s2,
         );
         tic_handle = Some(std::thread::spawn(move || {
-            tic_thread(ports, configs, vmax, amax, sh, st)
+            tic_thread(ports, configs, vmax, amax, sh, st, neutral)
         }));
     }
 
     let mut lp = ctx.fixed_loop(cfg.run.rates.actuators_hz)?;
     let start_ns = samples::now_ns();
     let mut last_seq: Option<u64> = None;
+    let mut last_foreign_report_ns: Option<u64> = None;
     if cfg.run.auto_arm {
         safety.arm(start_ns);
     }
@@ -705,6 +715,19 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
                 _ => {}
             });
             let cmd = cmd_sub.latest().ok().flatten().or(cmd_sub.last().copied());
+            // Only the control node this run's supervisor started may command (see
+            // crate::supervision); anything else counts as no command at all.
+            let cmd = cmd.filter(|c| guard.admits(c));
+            if last_foreign_report_ns.is_none_or(|t| now.saturating_sub(t) >= 1_000_000_000)
+                && let Some(n) = guard.take_unreported()
+            {
+                last_foreign_report_ns = Some(now);
+                ctx.event(
+                    EventLevel::Error,
+                    samples::event_code::FOREIGN_COMMAND,
+                    &format!("refused {n} commands not from this run's control node"),
+                );
+            }
             if let Some(c) = &cmd
                 && last_seq != Some(c.sequence)
             {
@@ -758,6 +781,7 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
                 arm_m: tics.measured_m,
                 armed: u8::from(out.armed),
                 failsafe_count: safety.failsafes(),
+                foreign_commands: guard.refused(),
                 ..ActuatorFeedback::default()
             };
             for m in 0..4 {

@@ -12,6 +12,7 @@
 
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader, IsTerminal, Write};
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -29,8 +30,8 @@ use crate::canlog::{CanWatcher, candump_iface};
 use crate::config::{Config, RestartPolicy};
 use crate::nodes::{NodeName, run_mass_kg};
 use crate::samples::{
-    ActuatorCommand, ActuatorFeedback, Event, LoopHealth, NodeId, OperatorCommand, PlantTruth,
-    SetpointSample, operator_code,
+    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId, OperatorCommand,
+    PlantTruth, SetpointSample, event_code, operator_code,
 };
 use crate::services::{ServiceSet, Stream};
 use crate::sim::{SaturationFlags, TrackingMetrics, judge};
@@ -113,6 +114,11 @@ pub struct RunSummary {
     pub node_failures: u32,
     /// Restarts made.
     pub restarts: u32,
+    /// Times a node stopped ticking for [`NODE_LIVENESS_TIMEOUT`] while its process was there
+    /// (hung, or stopped by SIGSTOP).
+    pub node_stalls: u32,
+    /// Commands the actuators refused: not from the control node this run started.
+    pub foreign_commands: u64,
     /// Per node loop figures.
     pub loops: HashMap<String, LoopSummary>,
     /// CAN bus load, % of 1 Mbit/s, averaged over the run.
@@ -195,35 +201,229 @@ pub fn utc_stamp() -> String {
     )
 }
 
+/// A node whose loop made no progress for this long (the tick count of its health samples,
+/// published every 0.5 s, did not grow) while its process is there counts as stalled: hung, or
+/// stopped (SIGSTOP). It is reported; with `run.restart = "on_failure"` it is killed and
+/// restarted like a node that exited.
+pub const NODE_LIVENESS_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// A node's first loop health must arrive within this long of its start; a first start that
+/// takes longer fails the run's start.
+pub const NODE_START_TIMEOUT: Duration = Duration::from_secs(30);
+
 struct NodeProc {
     name: NodeName,
     child: Child,
     restarts: u32,
     /// Dead, to be restarted at this instant.
     restart_at: Option<Instant>,
+    /// When this incarnation was started.
+    started_at: Instant,
+    /// The newest tick count this incarnation reported, and when it last grew.
+    ticks: Option<u64>,
+    progress_at: Instant,
+    /// Reported stalled and not ticking again since.
+    stalled: bool,
+    /// The run's first start of this node (not a restart).
+    first_start: bool,
 }
 
-fn spawn_node(
-    exe: &Path,
-    name: NodeName,
-    config: &Path,
-    prefix: &str,
-    tic_port: Option<&str>,
-) -> Result<Child> {
-    let mut cmd = Command::new(exe);
-    cmd.args(["node", name.name(), "--config"])
-        .arg(config)
-        .args(["--prefix", prefix]);
-    if let Some(p) = tic_port {
-        cmd.args(["--tic-port", p]);
+impl NodeProc {
+    fn new(name: NodeName, child: Child) -> Self {
+        let now = Instant::now();
+        Self {
+            name,
+            child,
+            restarts: 0,
+            restart_at: None,
+            started_at: now,
+            ticks: None,
+            progress_at: now,
+            stalled: false,
+            first_start: true,
+        }
     }
-    if name == NodeName::Plant {
-        cmd.stdout(Stdio::piped());
-    } else {
-        cmd.stdout(Stdio::null());
+
+    /// A new incarnation runs.
+    fn replace(&mut self, child: Child) {
+        let restarts = self.restarts;
+        *self = Self::new(self.name, child);
+        self.restarts = restarts;
+        self.first_start = false;
     }
-    cmd.spawn()
-        .with_context(|| format!("spawning the {} node", name.name()))
+}
+
+/// Makes the child get SIGTERM when the supervisor (this thread) dies, and refuse to start if
+/// it already has (see [`crate::supervision`]).
+fn die_with_supervisor(cmd: &mut Command) {
+    // SAFETY: getpid(2) has no memory effects.
+    let supervisor = unsafe { libc::getpid() };
+    // SAFETY: between fork and exec only async-signal-safe calls, no allocation: prctl(2) and
+    // getppid(2); errors are built from raw OS codes.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if libc::getppid() != supervisor {
+                return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
+            }
+            Ok(())
+        });
+    }
+}
+
+/// Starts the nodes of one run, with what ties them to this supervisor.
+struct Spawner {
+    exe: PathBuf,
+    config: PathBuf,
+    prefix: String,
+    /// The run's command secret (given to the actuators only).
+    secret: u64,
+    /// Incarnations of the control node started so far.
+    control_incarnations: u64,
+}
+
+impl Spawner {
+    fn spawn(&mut self, name: NodeName, tic_port: Option<&str>) -> Result<Child> {
+        use crate::supervision as sv;
+        let mut cmd = Command::new(&self.exe);
+        cmd.args(["node", name.name(), "--config"])
+            .arg(&self.config)
+            .args(["--prefix", &self.prefix]);
+        if let Some(p) = tic_port {
+            cmd.args(["--tic-port", p]);
+        }
+        if name == NodeName::Plant {
+            cmd.stdout(Stdio::piped());
+        } else {
+            cmd.stdout(Stdio::null());
+        }
+        cmd.env(sv::SUPERVISOR_PID_ENV, std::process::id().to_string())
+            .env_remove(sv::COMMAND_SECRET_ENV)
+            .env_remove(sv::CONTROL_INCARNATION_ENV)
+            .env_remove(sv::CONTROL_TOKEN_ENV);
+        match name {
+            NodeName::Actuators => {
+                cmd.env(sv::COMMAND_SECRET_ENV, self.secret.to_string());
+            }
+            NodeName::Control => {
+                let n = self.control_incarnations + 1;
+                cmd.env(sv::CONTROL_INCARNATION_ENV, n.to_string()).env(
+                    sv::CONTROL_TOKEN_ENV,
+                    sv::incarnation_token(self.secret, n).to_string(),
+                );
+            }
+            _ => {}
+        }
+        die_with_supervisor(&mut cmd);
+        let child = cmd
+            .spawn()
+            .with_context(|| format!("spawning the {} node", name.name()))?;
+        if name == NodeName::Control {
+            self.control_incarnations += 1;
+        }
+        Ok(child)
+    }
+
+    /// Starts the plant; with `want_pty`, waits for the path of its Tic pty (killing it when
+    /// none comes).
+    fn spawn_plant(&mut self, want_pty: bool) -> Result<(Child, Option<String>)> {
+        let mut child = self.spawn(NodeName::Plant, None)?;
+        let Some(stdout) = child.stdout.take() else {
+            let _ = child.kill();
+            let _ = child.wait();
+            anyhow::bail!("the plant node's stdout");
+        };
+        let rx = stdout_lines(stdout);
+        if !want_pty {
+            return Ok((child, None));
+        }
+        match rx.recv_timeout(Duration::from_secs(30)) {
+            Ok(line) => Ok((child, line.strip_prefix("tic-pty ").map(str::to_string))),
+            Err(_) => {
+                let _ = child.kill();
+                let status = child.wait().ok();
+                anyhow::bail!(
+                    "the plant node did not report its Tic pty within 30 s ({})",
+                    status.map_or_else(|| "killed".to_string(), |s| s.to_string())
+                );
+            }
+        }
+    }
+}
+
+/// Starts `names` in order with `spawn`, adding each to `procs`. When one fails to start,
+/// stops and reaps every process already started (SIGTERM, SIGKILL after 5 s) before
+/// returning the error, so that no node of a run that failed to start is left behind.
+fn launch(
+    procs: &mut Vec<NodeProc>,
+    names: &[NodeName],
+    mut spawn: impl FnMut(NodeName) -> Result<Child>,
+) -> Result<()> {
+    for &n in names {
+        match spawn(n) {
+            Ok(child) => procs.push(NodeProc::new(n, child)),
+            Err(e) => {
+                stop_all(procs);
+                return Err(e);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Starts a new incarnation of `procs[i]` (its old process is dead). A new plant makes a new
+/// Tic pty: an actuators node still on the old one would see every board faulted for good, so
+/// the actuators are stopped first (rotors to zero) and started again on the new pty: a fresh
+/// actuators node starts disarmed and checks its boards afresh, which is safer than repointing
+/// a live one at new boards. Returns how many other nodes were restarted with it.
+fn restart_node(
+    spawner: &mut Spawner,
+    procs: &mut [NodeProc],
+    i: usize,
+    want_pty: bool,
+    tic_pty: &mut Option<String>,
+) -> Result<u32> {
+    let name = procs[i].name;
+    if name != NodeName::Plant {
+        let port = if name == NodeName::Actuators {
+            tic_pty.clone()
+        } else {
+            None
+        };
+        let child = spawner.spawn(name, port.as_deref())?;
+        procs[i].replace(child);
+        procs[i].restarts += 1;
+        return Ok(0);
+    }
+    let actuators = procs
+        .iter()
+        .position(|p| p.name == NodeName::Actuators && p.restart_at.is_none());
+    if want_pty && let Some(a) = actuators {
+        terminate(&procs[a].child);
+        wait_or_kill(&mut procs[a].child, Duration::from_secs(5));
+    }
+    let (child, pty) = spawner.spawn_plant(want_pty)?;
+    procs[i].replace(child);
+    procs[i].restarts += 1;
+    *tic_pty = pty;
+    if want_pty && let Some(a) = actuators {
+        let child = spawner.spawn(NodeName::Actuators, tic_pty.as_deref())?;
+        procs[a].replace(child);
+        return Ok(1);
+    }
+    Ok(0)
+}
+
+/// SIGTERM to every node, then waits for each (SIGKILL after 5 s).
+fn stop_all(procs: &mut [NodeProc]) {
+    for p in procs.iter() {
+        terminate(&p.child);
+    }
+    for p in procs.iter_mut() {
+        wait_or_kill(&mut p.child, Duration::from_secs(5));
+    }
 }
 
 /// A child's stdout as lines, read on a thread of their own.
@@ -265,6 +465,7 @@ fn spawn_logger(
         return None;
     }
     let mut cmd = Command::new(&bin);
+    die_with_supervisor(&mut cmd);
     cmd.args(["--prefix", prefix, "--ready", "--json", "--config"])
         .arg(config)
         .arg("--rrd")
@@ -328,13 +529,16 @@ fn wait_or_kill(child: &mut Child, within: Duration) {
     let _ = child.wait();
 }
 
-/// Keeps the newest loop health of each node.
+/// Keeps the newest loop health of each node, and hands `fresh` each node that sent one with
+/// its tick count.
 fn collect_health(
     subs: &mut [(NodeName, crate::services::SampleSubscriber<LoopHealth>)],
     health: &mut HashMap<String, LoopSummary>,
+    mut fresh: impl FnMut(NodeName, u64),
 ) {
     for (n, sub) in subs {
         if let Ok(Some(h)) = sub.latest() {
+            fresh(*n, h.ticks);
             health.insert(
                 n.name().to_string(),
                 LoopSummary {
@@ -377,6 +581,11 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut cmd_sub = services.subscriber::<ActuatorCommand>(Stream::Command)?;
     let mut fb_sub = services.subscriber::<ActuatorFeedback>(Stream::Feedback)?;
     let mut ev_sub = services.subscriber::<Event>(Stream::Events)?;
+    let mut ev_pub = services.publisher::<Event>(Stream::Events)?;
+    let mut report = |level: EventLevel, code: u32, text: &str| {
+        eprintln!("valhil run: {text}");
+        let _ = ev_pub.publish_stamped(Event::new(level, code, NodeId::Supervisor, text));
+    };
     let nodes = [
         NodeName::Plant,
         NodeName::Sensors,
@@ -445,42 +654,37 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         );
     }
 
-    // Start the nodes: the plant first, for its Tic pty.
+    // Start the nodes: the plant first, for its Tic pty. A node that cannot be started stops
+    // and reaps the ones already started (and the logger) before the error is reported.
+    let mut spawner = Spawner {
+        exe: exe.clone(),
+        config: config_path.clone(),
+        prefix: prefix.clone(),
+        secret: crate::supervision::new_secret(),
+        control_incarnations: 0,
+    };
+    let want_pty = cfg.run.tic.ports.iter().any(|p| p == "emulated");
     let mut procs: Vec<NodeProc> = Vec::new();
     let mut tic_pty: Option<String> = None;
+    let mut names = vec![NodeName::Sensors, NodeName::Control, NodeName::Actuators];
     if cfg.run.simulated_plant {
-        let mut child = spawn_node(&exe, NodeName::Plant, &config_path, &prefix, None)?;
-        let stdout = child.stdout.take().context("the plant node's stdout")?;
-        let rx = stdout_lines(stdout);
-        if cfg.run.tic.ports.iter().any(|p| p == "emulated") {
-            match rx.recv_timeout(Duration::from_secs(30)) {
-                Ok(line) => tic_pty = line.strip_prefix("tic-pty ").map(str::to_string),
-                Err(_) => {
-                    let _ = child.kill();
-                    anyhow::bail!("the plant node did not report its Tic pty within 30 s");
-                }
-            }
-        }
-        procs.push(NodeProc {
-            name: NodeName::Plant,
-            child,
-            restarts: 0,
-            restart_at: None,
-        });
+        names.insert(0, NodeName::Plant);
     }
-    for n in [NodeName::Sensors, NodeName::Control, NodeName::Actuators] {
-        let port = if n == NodeName::Actuators {
-            tic_pty.as_deref()
-        } else {
-            None
-        };
-        let child = spawn_node(&exe, n, &config_path, &prefix, port)?;
-        procs.push(NodeProc {
-            name: n,
-            child,
-            restarts: 0,
-            restart_at: None,
-        });
+    let launched = launch(&mut procs, &names, |n| match n {
+        NodeName::Plant => {
+            let (child, pty) = spawner.spawn_plant(want_pty)?;
+            tic_pty = pty;
+            Ok(child)
+        }
+        NodeName::Actuators => spawner.spawn(n, tic_pty.as_deref()),
+        _ => spawner.spawn(n, None),
+    });
+    if let Err(e) = launched {
+        if let Some(mut l) = logger.take() {
+            terminate(&l.child);
+            wait_or_kill(&mut l.child, Duration::from_secs(20));
+        }
+        return Err(e.context(format!("starting run `{prefix}`")));
     }
 
     let t0 = Instant::now();
@@ -501,6 +705,9 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut last_truth: Option<PlantTruth> = None;
     let mut max_z = 0.0f64;
     let mut fatal: Option<String> = None;
+    let mut start_failure: Option<String> = None;
+    let mut stalls = 0u32;
+    let mut foreign = 0u64;
     let live = opts.live && std::io::stderr().is_terminal();
     let mut last_status = Instant::now();
     loop {
@@ -533,9 +740,25 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             }
             last_truth = Some(*t);
         });
-        let _ = fb_sub.drain(|f| failsafes = failsafes.max(f.failsafe_count));
+        let _ = fb_sub.drain(|f| {
+            failsafes = failsafes.max(f.failsafe_count);
+            foreign = foreign.max(f.foreign_commands);
+        });
         let _ = ev_sub.drain(|_| {});
-        collect_health(&mut health_subs, &mut health);
+        let now = Instant::now();
+        collect_health(&mut health_subs, &mut health, |n, ticks| {
+            for p in procs
+                .iter_mut()
+                .filter(|p| p.name == n && p.restart_at.is_none())
+            {
+                // Ticks from the previous incarnation (a sample still queued) do not count:
+                // a new incarnation restarts its count, so any change is progress.
+                if p.ticks != Some(ticks) {
+                    p.ticks = Some(ticks);
+                    p.progress_at = now;
+                }
+            }
+        });
         // Supervise. A dead logger is reported, not fatal: the run does not need it.
         if let Some(l) = &mut logger
             && let Ok(Some(status)) = l.child.try_wait()
@@ -543,25 +766,26 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             eprintln!("valhil run: warning: valhil-logger exited ({status}); recording stopped");
             logger = None;
         }
-        for p in &mut procs {
+        for i in 0..procs.len() {
+            let p = &mut procs[i];
             if let Some(at) = p.restart_at {
                 if Instant::now() >= at && !stop.load(Ordering::SeqCst) {
                     p.restart_at = None;
-                    let port = if p.name == NodeName::Actuators {
-                        tic_pty.as_deref()
-                    } else {
-                        None
-                    };
-                    match spawn_node(&exe, p.name, &config_path, &prefix, port) {
-                        Ok(c) => {
-                            p.child = c;
-                            p.restarts += 1;
-                            restarts += 1;
+                    let name = p.name;
+                    match restart_node(&mut spawner, &mut procs, i, want_pty, &mut tic_pty) {
+                        Ok(companion) => {
+                            restarts += 1 + companion;
+                            let p = &procs[i];
                             eprintln!(
-                                "valhil run: restarted the {} node ({} of {})",
-                                p.name.name(),
+                                "valhil run: restarted the {} node ({} of {}){}",
+                                name.name(),
                                 p.restarts,
-                                cfg.run.max_restarts
+                                cfg.run.max_restarts,
+                                if companion > 0 {
+                                    ", and the actuators node with its new Tic pty"
+                                } else {
+                                    ""
+                                }
                             );
                         }
                         Err(e) => fatal = Some(format!("{e:#}")),
@@ -569,18 +793,87 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
                 }
                 continue;
             }
+            let name = p.name.name();
+            let restartable = cfg.run.restart == RestartPolicy::OnFailure
+                && p.restarts < cfg.run.max_restarts
+                && !stop.load(Ordering::SeqCst);
             if let Ok(Some(status)) = p.child.try_wait() {
                 failures += 1;
-                eprintln!("valhil run: the {} node exited ({status})", p.name.name());
-                if cfg.run.restart == RestartPolicy::OnFailure
-                    && p.restarts < cfg.run.max_restarts
+                eprintln!("valhil run: the {name} node exited ({status})");
+                // A first start that ends in an error before the loop ever reported (a Tic
+                // port that does not open, say) would fail the same way again: the run does
+                // not start. A node killed by a signal is an ordinary failure.
+                if p.ticks.is_none()
+                    && p.first_start
+                    && status.code().is_some()
                     && !stop.load(Ordering::SeqCst)
                 {
+                    start_failure = Some(format!(
+                        "the {name} node failed at start ({status}; its error is above)"
+                    ));
+                } else if restartable {
                     p.restart_at =
                         Some(Instant::now() + Duration::from_secs_f64(cfg.run.restart_delay_s));
                 } else {
-                    fatal = Some(format!("the {} node exited ({status})", p.name.name()));
+                    fatal = Some(format!("the {name} node exited ({status})"));
                 }
+                continue;
+            }
+            // Liveness: the process is there, but does its loop tick?
+            let now = Instant::now();
+            if p.ticks.is_none() && p.first_start {
+                if now.duration_since(p.started_at) > NODE_START_TIMEOUT {
+                    start_failure = Some(format!(
+                        "the {name} node did not start its loop within {NODE_START_TIMEOUT:?}"
+                    ));
+                }
+                continue;
+            }
+            let silent = now.duration_since(if p.ticks.is_some() {
+                p.progress_at
+            } else {
+                p.started_at
+            });
+            let limit = if p.ticks.is_some() {
+                NODE_LIVENESS_TIMEOUT
+            } else {
+                NODE_START_TIMEOUT
+            };
+            if !p.stalled && silent > limit {
+                p.stalled = true;
+                stalls += 1;
+                let pid = p.child.id();
+                report(
+                    EventLevel::Error,
+                    event_code::NODE_STALLED,
+                    &format!(
+                        "the {name} node (pid {pid}) stopped ticking: no loop progress for {:.1} s",
+                        silent.as_secs_f64()
+                    ),
+                );
+                if restartable {
+                    failures += 1;
+                    let _ = p.child.kill();
+                    let _ = p.child.wait();
+                    report(
+                        EventLevel::Warn,
+                        event_code::NODE_STALLED,
+                        &format!("killed the stalled {name} node (pid {pid}) to restart it"),
+                    );
+                    p.restart_at =
+                        Some(Instant::now() + Duration::from_secs_f64(cfg.run.restart_delay_s));
+                } else if cfg.run.restart == RestartPolicy::OnFailure {
+                    fatal = Some(format!(
+                        "the {name} node stopped ticking and has no restart left"
+                    ));
+                }
+            } else if p.stalled && silent <= limit {
+                p.stalled = false;
+                report(
+                    EventLevel::Info,
+                    event_code::NODE_STALLED,
+                    &format!("the {name} node (pid {}) ticks again", p.child.id()),
+                );
             }
         }
         let elapsed = t0.elapsed().as_secs_f64();
@@ -608,6 +901,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         if stop.load(Ordering::SeqCst)
             || done
             || fatal.is_some()
+            || start_failure.is_some()
             || elapsed >= limit_s
             || (crashed && elapsed > 1.0)
         {
@@ -620,12 +914,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     }
     let duration_s = t0.elapsed().as_secs_f64();
     // Stop every node and collect their last health.
-    for p in &mut procs {
-        terminate(&p.child);
-    }
-    for p in &mut procs {
-        wait_or_kill(&mut p.child, Duration::from_secs(5));
-    }
+    stop_all(&mut procs);
     // The logger last: it drains what the nodes sent last, finishes the file and reports.
     let mut rrd = None;
     let mut logger_samples = None;
@@ -648,8 +937,11 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         }
         rrd = Some(l.rrd);
     }
-    collect_health(&mut health_subs, &mut health);
-    let _ = fb_sub.drain(|f| failsafes = failsafes.max(f.failsafe_count));
+    collect_health(&mut health_subs, &mut health, |_, _| {});
+    let _ = fb_sub.drain(|f| {
+        failsafes = failsafes.max(f.failsafe_count);
+        foreign = foreign.max(f.foreign_commands);
+    });
     let can = watcher.stop();
     if let Some(e) = &can.first_error {
         eprintln!(
@@ -665,6 +957,9 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         .map_or(0.0, |&l| l as f64 / 1000.0);
     if let Some(f) = fatal {
         eprintln!("valhil run: {f}");
+    }
+    if let Some(f) = start_failure {
+        anyhow::bail!("starting run `{prefix}`: {f}; every node of the run was stopped");
     }
     let tracks = judge(
         &cfg.criteria,
@@ -692,6 +987,8 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         failsafes,
         node_failures: failures,
         restarts,
+        node_stalls: stalls,
+        foreign_commands: foreign,
         loops: health,
         can_bus_load_pct: if duration_s > 0.0 {
             100.0 * can.bits as f64 / duration_s / 1e6
@@ -738,6 +1035,12 @@ impl RunSummary {
             self.state_to_command_median_us,
             self.lost_samples
         );
+        if self.node_stalls > 0 || self.foreign_commands > 0 {
+            s += &format!(
+                "  node stalls: {}, foreign commands refused: {}\n",
+                self.node_stalls, self.foreign_commands
+            );
+        }
         let mut names: Vec<&String> = self.loops.keys().collect();
         names.sort();
         for n in names {
@@ -807,4 +1110,39 @@ pub fn operator(prefix: &str, arm: bool, timeout: Duration) -> Result<()> {
         if arm { "arming" } else { "disarming" },
         timeout
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A node that fails to spawn after others started: every process already started is
+    /// stopped and reaped (gone from /proc) before the error comes back, and the error names
+    /// the node.
+    #[test]
+    fn a_failed_spawn_stops_and_reaps_the_nodes_already_started() {
+        let mut procs = Vec::new();
+        let mut pids = Vec::new();
+        let r = launch(
+            &mut procs,
+            &[NodeName::Plant, NodeName::Sensors, NodeName::Control],
+            |n| {
+                if n == NodeName::Control {
+                    anyhow::bail!("spawning the control node: no such program");
+                }
+                let c = Command::new("sleep").arg("600").spawn()?;
+                pids.push(c.id());
+                Ok(c)
+            },
+        );
+        let e = r.expect_err("the third spawn fails");
+        assert!(format!("{e:#}").contains("control node"), "{e:#}");
+        assert_eq!(pids.len(), 2);
+        for pid in pids {
+            assert!(
+                !Path::new(&format!("/proc/{pid}")).exists(),
+                "process {pid} was left behind"
+            );
+        }
+    }
 }

@@ -310,6 +310,11 @@ pub struct ActuatorCommand {
     pub thrust_saturated: u8,
     /// Roll, pitch, yaw: non-zero when the torque demand was clipped.
     pub torque_saturated: [u8; 3],
+    /// The control node's incarnation as `valhil run` numbered it (0: not started by it).
+    pub incarnation: u64,
+    /// The token of `incarnation` (see [`crate::supervision`]); the actuators of a supervised
+    /// run refuse a command whose token does not match.
+    pub incarnation_token: u64,
 }
 impl_sample!(ActuatorCommand, Command);
 
@@ -388,6 +393,8 @@ pub struct ActuatorFeedback {
     pub armed: u8,
     /// Failsafes entered since the node started.
     pub failsafe_count: u32,
+    /// Commands refused since the node started: not from the control node `valhil run` started.
+    pub foreign_commands: u64,
 }
 impl_sample!(ActuatorFeedback, Feedback);
 
@@ -517,6 +524,10 @@ pub mod event_code {
     pub const DEADLINE: u32 = 31;
     /// Samples were lost.
     pub const SAMPLES_LOST: u32 = 32;
+    /// A node stopped ticking (the supervisor saw no loop progress), or ticks again.
+    pub const NODE_STALLED: u32 = 40;
+    /// The actuators refused commands from a control node the supervisor did not start.
+    pub const FOREIGN_COMMAND: u32 = 41;
 }
 
 /// Capacity of [`Event::text`] in bytes.
