@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 use valhil_drivers::can::{BusOptions, open_bus};
 use valhil_drivers::dronecan::{Decoder, KnownMessage, ReassemblerConfig};
-use valhil_runtime::samples::{ActuatorCommand, Event, NodeId, PlantTruth, event_code};
+use valhil_runtime::samples::{ActuatorCommand, Event, LoopHealth, NodeId, PlantTruth, event_code};
 use valhil_runtime::services::{ServiceSet, Stream};
 use valhil_tests::valhil_bin;
 
@@ -72,6 +72,8 @@ impl Run {
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             for l in BufReader::new(stderr).lines().map_while(Result::ok) {
+                // Shown with --nocapture, and in the summary's assertions.
+                eprintln!("  | {l}");
                 let _ = tx.send(l);
             }
         });
@@ -177,6 +179,19 @@ fn wait_commands(
             seen >= n
         },
     );
+}
+
+/// Waits until the loop of `node` has published its health (the supervisor watches its ticks
+/// from then on; before, a silent node is still starting).
+fn wait_health(services: &ServiceSet, node: NodeId) {
+    let mut health = services
+        .subscriber::<LoopHealth>(Stream::Health(node))
+        .unwrap();
+    let mut ticks = 0;
+    wait_for(&format!("the {node} loop's health"), || {
+        let _ = health.drain(|h| ticks = h.ticks);
+        ticks > 0
+    });
 }
 
 /// `valhil arm --prefix P`, retried until it succeeds.
@@ -380,6 +395,7 @@ fn stopped_control_node_is_reported_killed_and_restarted() {
         .subscriber::<ActuatorCommand>(Stream::Command)
         .unwrap();
     wait_commands(&mut commands, 1, 100);
+    wait_health(&services, NodeId::Control);
     let control = run.node_pids("control");
     assert_eq!(control.len(), 1, "{control:?}");
     signal(control[0], libc::SIGSTOP);
@@ -420,6 +436,7 @@ fn stopped_control_node_is_reported_without_restart() {
         .subscriber::<ActuatorCommand>(Stream::Command)
         .unwrap();
     wait_commands(&mut commands, 1, 100);
+    wait_health(&services, NodeId::Control);
     let control = run.node_pids("control");
     assert_eq!(control.len(), 1, "{control:?}");
     signal(control[0], libc::SIGSTOP);
