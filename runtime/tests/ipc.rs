@@ -87,6 +87,8 @@ fn every_sample_type_round_trips() {
             arm_saturated: [0, 0, 1, 0],
             thrust_saturated: 1,
             torque_saturated: [0, 0, 1],
+            incarnation: 2,
+            incarnation_token: 0xDEAD_BEEF,
         },
     );
     let mut fb = ActuatorFeedback {
