@@ -483,6 +483,7 @@ fn control_node(ctx: &mut NodeContext) -> Result<()> {
         .services
         .subscriber::<ActuatorFeedback>(Stream::Feedback)?;
     let mut cmd_pub = ctx.services.publisher::<ActuatorCommand>(Stream::Command)?;
+    let (incarnation, incarnation_token) = crate::supervision::control_identity_from_env()?;
     let mut sp_pub = ctx.services.publisher::<SetpointSample>(Stream::Setpoint)?;
     let dt_s = 1.0 / cfg.run.rates.control_hz;
     let mut lp = ctx.fixed_loop(cfg.run.rates.control_hz)?;
@@ -535,6 +536,8 @@ fn control_node(ctx: &mut NodeContext) -> Result<()> {
                 arm_saturated: sat.arms.map(u8::from),
                 thrust_saturated: u8::from(sat.thrust),
                 torque_saturated: sat.torque.map(u8::from),
+                incarnation,
+                incarnation_token,
                 ..ActuatorCommand::default()
             });
             let _ = sp_pub.publish_stamped(SetpointSample {
@@ -617,6 +620,7 @@ fn tic_thread(
     stop: Arc<AtomicBool>,
     rt: RtConfig,
     rt_report: std::sync::mpsc::Sender<String>,
+    neutral_m: f64,
 ) -> Result<()> {
     // It inherited the actuators loop's scheduling; set its own (see `tic_thread_priority`).
     if rt.sched_fifo_priority.is_some() {
@@ -702,6 +706,10 @@ fn tic_thread(
         }
         ControlFlow::Continue(())
     })?;
+    // Stopped (Ctrl-C, SIGTERM, the supervisor gone): leave the arms at neutral.
+    for d in &mut drivers {
+        let _ = d.set_target_arm_m(neutral_m);
+    }
     Ok(())
 }
 
@@ -725,6 +733,7 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
         Safety::new(watchdog_ns, neutral).with_max_rotor_speed(cfg.plant.omega_max_rad_s);
     let mass_kg = run_mass_kg(&cfg);
     let max_liftable_kg = max_liftable_mass_kg(&cfg.plant);
+    let mut guard = crate::supervision::CommandGuard::from_env()?;
     let val = cfg.run.airframe == Airframe::Val;
 
     // Tic boards: in a thread of their own, so serial waits never stall the loop.
@@ -786,7 +795,7 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
             ..RtConfig::default()
         };
         tic_handle = Some(std::thread::spawn(move || {
-            tic_thread(ports, configs, vmax, amax, sh, st, tic_rt, rt_tx)
+            tic_thread(ports, configs, vmax, amax, sh, st, tic_rt, rt_tx, neutral)
         }));
     }
 
@@ -798,6 +807,7 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
     let mut auto_arm_pending = cfg.run.auto_arm;
     let mut last_refusal: Option<u32> = None;
     let mut last_state: Option<StateEstimate> = None;
+    let mut last_foreign_report_ns: Option<u64> = None;
     let mut error: Option<anyhow::Error> = None;
     let mut hp = ctx.health_publisher()?;
     /// ESCs get this long to report before a missing status counts as lost (ns).
@@ -879,6 +889,19 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
             // Only a command stamped after the arming instant reaches the ESCs: never the
             // last one a dead or stopped controller left behind.
             let cmd = cmd_sub.latest().ok().flatten().or(cmd_sub.last().copied());
+            // Only the control node this run's supervisor started may command (see
+            // crate::supervision); anything else counts as no command at all.
+            let cmd = cmd.filter(|c| guard.admits(c));
+            if last_foreign_report_ns.is_none_or(|t| now.saturating_sub(t) >= 1_000_000_000)
+                && let Some(n) = guard.take_unreported()
+            {
+                last_foreign_report_ns = Some(now);
+                ctx.event(
+                    EventLevel::Error,
+                    samples::event_code::FOREIGN_COMMAND,
+                    &format!("refused {n} commands not from this run's control node"),
+                );
+            }
             let current = cmd.filter(|c| safety.passes(c.timestamp_ns));
             if let Some(c) = &current
                 && last_seq != Some(c.sequence)
@@ -914,6 +937,7 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
                 arm_m: tics.measured_m,
                 armed: u8::from(out.armed),
                 failsafe_count: safety.failsafes(),
+                foreign_commands: guard.refused(),
                 ..ActuatorFeedback::default()
             };
             for m in 0..4 {
