@@ -8,10 +8,13 @@
 //! - [`experiment`]: Table II, arm selection, payload tracking and the payload sweep.
 //! - [`nodes`]: the real-time nodes of a HIL run (plant, sensors, control, actuators).
 //! - [`run`]: `valhil run`, the supervisor of a HIL run.
+//! - [`check`]: `--check`, the dry run of the commands systemd units start.
+//! - [`buslock`]: one controller per CAN bus (a `flock(2)` named after the bus).
 //! - [`safety`]: arming, the command watchdog and failsafe of the actuator node.
 //! - [`tune`]: the gain-tuning procedure applied to both airframes alike.
 //! - [`mod@bench`]: `valhil bench sim`.
 //! - [`rtloop`]: the fixed-rate loop on absolute deadlines, its statistics and real-time setup.
+//! - [`bench_soak`]: `valhil bench soak`, a long run watched for memory growth and losses.
 //! - [`bench_loop`]: the loop's wake jitter against a bare `clock_nanosleep` loop.
 //! - [`samples`]: the fixed-size samples the processes exchange.
 //! - [`services`]: typed iceoryx2 services per run prefix, and `valhil clean`.
@@ -21,7 +24,10 @@ pub mod bench;
 pub mod bench_ipc;
 pub mod bench_logger;
 pub mod bench_loop;
+pub mod bench_soak;
+pub mod buslock;
 pub mod canlog;
+pub mod check;
 pub mod cli;
 pub mod config;
 pub mod experiment;

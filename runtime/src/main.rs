@@ -42,6 +42,12 @@ enum Command {
     },
     /// Bring up a complete HIL run against the simulated plant (or the hardware), supervise
     /// it, and print a summary.
+    ///
+    /// Exit status: 0 the run ended as asked (mission done, --duration, Ctrl-C) with no node
+    /// failure, failsafe or crash; 1 the supervisor failed after the start; 2 the run was
+    /// refused before any node started (bad option or config, a bus that cannot carry frames
+    /// between processes, a bus another run holds); 3 a node died; 4 the actuators entered
+    /// failsafe; 5 the plant crashed. When several apply, the highest wins.
     Run {
         /// Configuration file [default: deploy/sim.toml, built in].
         #[arg(long, short)]
@@ -89,6 +95,10 @@ enum Command {
         /// Serial port of the Tic boards when run.tic.ports is `emulated` (the plant's pty).
         #[arg(long)]
         tic_port: Option<String>,
+        /// Dry run: validate the arguments and the config as a start would, print what was
+        /// checked and exit 0, without touching a bus, a service or a serial port.
+        #[arg(long)]
+        check: bool,
     },
     /// Arm the actuators of a run (waits for the actuator node to confirm).
     Arm {
@@ -202,6 +212,16 @@ enum BenchWhat {
         /// With --same-run: length of each phase (s).
         #[arg(long, default_value_t = 10.0)]
         phase_s: f64,
+    },
+    /// A long `valhil run` (the mission, then a hold): per node and the logger, RSS at the
+    /// start and the end (growth target < 1 MB/h), deadline misses, lost samples, and the
+    /// recording's size once a minute.
+    Soak {
+        #[command(flatten)]
+        common: Common,
+        /// Length of the run (s).
+        #[arg(long, default_value_t = 3600.0)]
+        duration_s: f64,
     },
     /// Closed-loop steps per second on one thread, and the default sweep's wall time.
     Sim {
@@ -419,6 +439,15 @@ fn main() -> Result<()> {
                 let r = r?;
                 print_report(common.json, &r, |r| r.render())
             }
+            BenchWhat::Soak { common, duration_s } => {
+                let exe = std::env::current_exe().context("finding this program's path")?;
+                let dir =
+                    std::env::temp_dir().join(format!("valhil-bench-soak-{}", std::process::id()));
+                let r = valhil_runtime::bench_soak::bench_soak(&exe, &dir, duration_s);
+                let _ = std::fs::remove_dir_all(&dir);
+                let r = r?;
+                print_report(common.json, &r, |r| r.render())
+            }
             BenchWhat::Sim { common, steps } => {
                 let cfg = load_config(&common.config)?;
                 let n = threads(None);
@@ -480,11 +509,27 @@ fn main() -> Result<()> {
                 candump,
                 no_logger,
             };
-            let summary = valhil_runtime::run::run(&opts, stop_flag()?)?;
+            let summary = match valhil_runtime::run::run(&opts, stop_flag()?) {
+                Ok(s) => s,
+                Err(e) => {
+                    eprintln!("Error: {e:?}");
+                    std::process::exit(if valhil_runtime::run::is_start_refused(&e) {
+                        valhil_runtime::run::exit_code::REFUSED
+                    } else {
+                        valhil_runtime::run::exit_code::ERROR
+                    });
+                }
+            };
             if json {
                 println!("{}", serde_json::to_string_pretty(&summary)?);
             } else {
                 print!("{}", summary.render());
+            }
+            let code = summary.exit_code();
+            if code != valhil_runtime::run::exit_code::OK {
+                use std::io::Write;
+                let _ = std::io::stdout().flush();
+                std::process::exit(code);
             }
             Ok(())
         }
@@ -493,14 +538,17 @@ fn main() -> Result<()> {
             config,
             prefix,
             tic_port,
+            check,
         } => {
             let mut cfg = load_config(&config)?;
-            let prefix = prefix.unwrap_or_else(|| cfg.run.prefix.clone());
-            anyhow::ensure!(
-                !prefix.is_empty(),
-                "no run prefix: pass --prefix or set run.prefix"
-            );
+            let prefix = valhil_runtime::check::standalone_prefix(prefix.as_deref(), &cfg)?;
             cfg.run.prefix = prefix.clone();
+            if check {
+                let line =
+                    valhil_runtime::check::check_node(&cfg, &prefix, name, tic_port.as_deref())?;
+                println!("{line}");
+                return Ok(());
+            }
             let mut ctx =
                 valhil_runtime::nodes::NodeContext::new(cfg, &prefix, name, stop_flag()?)?;
             valhil_runtime::nodes::run_node(&mut ctx, name, tic_port)

@@ -63,6 +63,37 @@ pub struct RunOptions {
     pub no_logger: bool,
 }
 
+/// Exit status of `valhil run`, so that scripts and CI can tell outcomes apart. When several
+/// apply, the highest wins (a crash over a failsafe over a node failure).
+pub mod exit_code {
+    /// The run ended as asked (mission done, `--duration` reached, or Ctrl-C) and no node
+    /// failed, no failsafe tripped, the plant did not crash.
+    pub const OK: i32 = 0;
+    /// An error after the run had started (the supervisor itself failed).
+    pub const ERROR: i32 = 1;
+    /// The run was refused before any node started: a bad option or config, a bus that
+    /// cannot carry frames between processes, or a bus another run holds. Also what clap
+    /// exits with for an unknown or malformed option.
+    pub const REFUSED: i32 = 2;
+    /// A node died (exited or was killed) during the run, restarted or not.
+    pub const NODE_FAILURE: i32 = 3;
+    /// The actuator node entered failsafe at least once.
+    pub const FAILSAFE: i32 = 4;
+    /// The simulated plant crashed.
+    pub const CRASH: i32 = 5;
+}
+
+/// Marks an error of [`run`] that refused the run before any node started (exit status
+/// [`exit_code::REFUSED`]); find it with `e.chain().any(|c| c.is::<StartRefused>())`.
+#[derive(Debug, thiserror::Error)]
+#[error("valhil run refused to start")]
+pub struct StartRefused;
+
+/// Whether the error `e` from [`run`] is a refused start.
+pub fn is_start_refused(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.is::<StartRefused>())
+}
+
 /// Loop figures of one node in the summary.
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct LoopSummary {
@@ -123,20 +154,30 @@ pub struct RunSummary {
     pub can_overruns: u64,
     /// The run's CAN traffic in candump log format (`[run] candump`), replayable with canplayer.
     pub candump: Option<PathBuf>,
-    /// Lines written to the candump log.
+    /// Whole lines written to the candump log (only lines that reached the file).
     pub candump_lines: u64,
+    /// Frames seen that the candump log lost: lines that could not be written (a full disk).
+    pub candump_lost_lines: u64,
     /// Samples the supervisor's subscriptions lost.
     pub lost_samples: u64,
     /// End-to-end latency from state sample to command (median, µs).
     pub state_to_command_median_us: f64,
     /// The run folder (config, logs).
     pub run_dir: PathBuf,
-    /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`).
+    /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`), also when
+    /// it is only partly written (see [`Self::rrd_status`]).
     pub rrd: Option<PathBuf>,
+    /// What the recording holds, when the logger ran: `complete`, `partial` (the logger died
+    /// or was killed before its report, or could not write everything: a full disk) or
+    /// `missing` (no file at all).
+    pub rrd_status: Option<RrdStatus>,
     /// Samples the logger recorded, from its exit report.
     pub logger_samples: Option<u64>,
-    /// Samples the logger lost (its subscribers' sequence gaps), from its exit report.
+    /// Samples the logger lost, from its exit report: its subscribers' sequence gaps plus
+    /// [`Self::logger_unwritten_samples`].
     pub logger_lost_samples: Option<u64>,
+    /// Samples the logger received but could not write to the file (a full disk).
+    pub logger_unwritten_samples: Option<u64>,
     /// Samples the logger logged per second of its busy (not sleeping) time: what it could
     /// sustain.
     pub logger_throughput_samples_per_busy_s: Option<f64>,
@@ -144,6 +185,19 @@ pub struct RunSummary {
     pub logger_busy_pct: Option<f64>,
     /// Criteria used.
     pub criteria: crate::config::Criteria,
+}
+
+/// What a run's `.rrd` file holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RrdStatus {
+    /// The logger stopped cleanly, reported, and wrote everything it received.
+    Complete,
+    /// The file holds only part of the run: the logger died or was killed before its report
+    /// (the file is readable up to its last flush), or it could not write everything.
+    Partial,
+    /// The logger ran but left no file.
+    Missing,
 }
 
 /// Reads the run's configuration and applies the overrides.
@@ -348,10 +402,37 @@ fn collect_health(
     }
 }
 
+/// Refuses a bus spec that cannot carry frames between the processes of a run
+/// (`loopback:<name>` is a hub inside one process).
+pub fn check_multiprocess_bus(bus: &str) -> Result<()> {
+    use valhil_drivers::can::BusSpec;
+    let spec: BusSpec = bus
+        .parse()
+        .with_context(|| format!("config key run.bus (or --bus) `{bus}`"))?;
+    anyhow::ensure!(
+        !matches!(spec, BusSpec::Loopback(_)),
+        "run.bus (or --bus) `{bus}`: a loopback bus lives inside one process and cannot carry frames between the run's node processes; use shm:<name> (or vcan0, can0)"
+    );
+    Ok(())
+}
+
 /// Runs a whole HIL run and returns its summary. `stop` ends it early (Ctrl-C).
 pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
-    let cfg = resolve_config(opts)?;
+    if let Some(d) = opts.duration_s
+        && !(d.is_finite() && d > 0.0)
+    {
+        return Err(
+            anyhow::anyhow!("--duration {d}: must be a finite number of seconds > 0")
+                .context(StartRefused),
+        );
+    }
+    let cfg = resolve_config(opts).context(StartRefused)?;
+    check_multiprocess_bus(&cfg.run.bus).context(StartRefused)?;
     let prefix = cfg.run.prefix.clone();
+    // One controller per bus, held until this function returns (or the process dies).
+    let _bus_lock = crate::buslock::BusLock::acquire(&cfg.run.bus, &prefix)
+        .map_err(anyhow::Error::from)
+        .context(StartRefused)?;
     // Absolute, so that the summary's paths name the files wherever it is read.
     let absolute =
         |p: PathBuf| std::path::absolute(&p).with_context(|| format!("resolving {}", p.display()));
@@ -426,9 +507,10 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         None
     };
 
-    // Two controllers on one bus would drive each other's ESCs (two simulated runs on the
-    // default shm:valhil, say): listen briefly before this run's nodes send anything (other
-    // runs command their ESCs at 400 Hz), and refuse if another controller is commanding.
+    // Two controllers on one bus would drive each other's ESCs. Another valhil run is kept
+    // off by the bus lock above; a controller that is not valhil (a flight controller on a
+    // real can0) takes no lock, so also listen briefly before this run's nodes send anything
+    // (ESCs are commanded at hundreds of Hz), and refuse if someone is commanding.
     let listen_until = Instant::now() + Duration::from_millis(100);
     while watcher.esc_commands() == 0 && Instant::now() < listen_until {
         std::thread::sleep(Duration::from_millis(5));
@@ -438,11 +520,12 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             terminate(&l.child);
             wait_or_kill(&mut l.child, Duration::from_secs(5));
         }
-        anyhow::bail!(
+        return Err(anyhow::anyhow!(
             "another controller is already commanding ESCs on the bus `{}` ({} ESC commands seen before this run started): give this run its own bus (--bus shm:<name>, or [run] bus)",
             cfg.run.bus,
             watcher.esc_commands()
-        );
+        )
+        .context(StartRefused));
     }
 
     // Start the nodes: the plant first, for its Tic pty.
@@ -501,6 +584,8 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut last_truth: Option<PlantTruth> = None;
     let mut max_z = 0.0f64;
     let mut fatal: Option<String> = None;
+    // The recording of a logger that died during the run: partial, not absent.
+    let mut logger_gone: Option<PathBuf> = None;
     let live = opts.live && std::io::stderr().is_terminal();
     let mut last_status = Instant::now();
     loop {
@@ -541,6 +626,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             && let Ok(Some(status)) = l.child.try_wait()
         {
             eprintln!("valhil run: warning: valhil-logger exited ({status}); recording stopped");
+            logger_gone = Some(l.rrd.clone());
             logger = None;
         }
         for p in &mut procs {
@@ -632,6 +718,8 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut logger_lost_samples = None;
     let mut logger_throughput = None;
     let mut logger_busy_pct = None;
+    let mut logger_unwritten = None;
+    let mut rrd_status = None;
     if let Some(mut l) = logger.take() {
         terminate(&l.child);
         wait_or_kill(&mut l.child, Duration::from_secs(20));
@@ -639,6 +727,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             if let Ok(doc) = serde_json::from_str::<serde_json::Value>(&line) {
                 logger_samples = doc["samples"].as_u64();
                 logger_lost_samples = doc["lost"].as_u64();
+                logger_unwritten = doc["unwritten"].as_u64();
                 logger_throughput = doc["throughput_samples_per_busy_s"].as_f64();
                 logger_busy_pct = match (doc["busy_s"].as_f64(), doc["elapsed_s"].as_f64()) {
                     (Some(b), Some(e)) if e > 0.0 => Some(100.0 * b / e),
@@ -646,7 +735,20 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
                 };
             }
         }
+        rrd_status = Some(if logger_samples.is_some() && logger_unwritten == Some(0) {
+            RrdStatus::Complete
+        } else {
+            RrdStatus::Partial
+        });
         rrd = Some(l.rrd);
+    } else if let Some(p) = logger_gone {
+        rrd_status = Some(RrdStatus::Partial);
+        rrd = Some(p);
+    }
+    if let Some(p) = &rrd
+        && !p.exists()
+    {
+        rrd_status = Some(RrdStatus::Missing);
     }
     collect_health(&mut health_subs, &mut health);
     let _ = fb_sub.drain(|f| failsafes = failsafes.max(f.failsafe_count));
@@ -702,12 +804,15 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         can_overruns: can.overruns,
         candump: can.log.clone(),
         candump_lines: can.logged,
+        candump_lost_lines: can.log_errors,
         lost_samples: lost,
         state_to_command_median_us: median_us,
         run_dir,
         rrd,
+        rrd_status,
         logger_samples,
         logger_lost_samples,
+        logger_unwritten_samples: logger_unwritten,
         logger_throughput_samples_per_busy_s: logger_throughput,
         logger_busy_pct,
         criteria: cfg.criteria,
@@ -715,6 +820,19 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
 }
 
 impl RunSummary {
+    /// The exit status `valhil run` ends with for this summary (see [`exit_code`]).
+    pub fn exit_code(&self) -> i32 {
+        if self.crashed {
+            exit_code::CRASH
+        } else if self.failsafes > 0 {
+            exit_code::FAILSAFE
+        } else if self.node_failures > 0 {
+            exit_code::NODE_FAILURE
+        } else {
+            exit_code::OK
+        }
+    }
+
     /// A readable summary.
     pub fn render(&self) -> String {
         let mut s = format!(
@@ -750,16 +868,26 @@ impl RunSummary {
         s += &format!("  run folder: {}\n", self.run_dir.display());
         if let Some(c) = &self.candump {
             s += &format!(
-                "  CAN log: {} ({} frames; replay with `canplayer -I {} vcan0={}`)\n",
+                "  CAN log: {} ({} frames{}; replay with `canplayer -I {} vcan0={}`)\n",
                 c.display(),
                 self.candump_lines,
+                if self.candump_lost_lines > 0 {
+                    format!(", {} lost: not written", self.candump_lost_lines)
+                } else {
+                    String::new()
+                },
                 c.display(),
                 crate::canlog::candump_iface(&self.bus)
             );
         }
         if let Some(rrd) = &self.rrd {
             s += &format!(
-                "  recording: {} ({} samples, {} lost; view it with `rerun {}`)\n",
+                "  recording{}: {} ({} samples, {} lost; view it with `rerun {}`)\n",
+                match self.rrd_status {
+                    Some(RrdStatus::Partial) => " (partial)",
+                    Some(RrdStatus::Missing) => " (missing: no file)",
+                    _ => "",
+                },
                 rrd.display(),
                 self.logger_samples
                     .map_or_else(|| "?".to_string(), |n| n.to_string()),
