@@ -141,8 +141,13 @@ pub struct LoggerReport {
     pub rrd: PathBuf,
     /// Samples logged, all streams.
     pub samples: u64,
-    /// Samples lost, all streams (sum of the subscribers' lost counts).
+    /// Samples lost, all streams: the subscribers' lost counts plus [`Self::unwritten`].
     pub lost: u64,
+    /// Samples received that did not reach the file: once writing the `.rrd` failed (a full
+    /// disk), every sample after the last flush that completed.
+    pub unwritten: u64,
+    /// Why writing the `.rrd` failed, if it did (the file holds what was flushed before).
+    pub file_error: Option<String>,
     /// Per stream.
     pub streams: Vec<StreamCount>,
     /// Wall time the logger ran (s).
@@ -157,7 +162,7 @@ impl LoggerReport {
     /// One line for the console.
     pub fn render(&self) -> String {
         format!(
-            "valhil-logger: {} samples in {:.1} s ({:.0} samples/s, busy {:.1} %: {:.0} samples per busy s), lost {} -> {}",
+            "valhil-logger: {} samples in {:.1} s ({:.0} samples/s, busy {:.1} %: {:.0} samples per busy s), lost {} ({} not written{}) -> {}",
             self.samples,
             self.elapsed_s,
             if self.elapsed_s > 0.0 {
@@ -172,6 +177,11 @@ impl LoggerReport {
             },
             self.throughput_samples_per_busy_s,
             self.lost,
+            self.unwritten,
+            self.file_error
+                .as_ref()
+                .map(|e| format!(": {e}"))
+                .unwrap_or_default(),
             self.rrd.display()
         )
     }
@@ -762,6 +772,25 @@ pub(crate) fn log_path(
     .map_err(LoggerError::rec)
 }
 
+/// Checks a `--connect` URL without connecting (`valhil-logger --check`).
+pub fn check_connect_url(url: &str) -> Result<(), LoggerError> {
+    proxy_uri(url).map(|_| ())
+}
+
+fn proxy_uri(url: &str) -> Result<rerun::external::re_uri::ProxyUri, LoggerError> {
+    match url.parse::<RedapUri>() {
+        Ok(RedapUri::Proxy(uri)) => Ok(uri),
+        Ok(_) => Err(LoggerError::BadUrl {
+            url: url.to_string(),
+            why: "not a proxy URL".into(),
+        }),
+        Err(e) => Err(LoggerError::BadUrl {
+            url: url.to_string(),
+            why: e.to_string(),
+        }),
+    }
+}
+
 fn open_recording(opts: &LoggerOptions) -> Result<RecordingStream, LoggerError> {
     open_sinks(Some(&opts.rrd), opts.connect.as_deref(), &opts.prefix)
 }
@@ -796,21 +825,7 @@ pub(crate) fn open_sinks(
         )),
         (None, Some(file)) => builder.set_sinks((file,)).map_err(LoggerError::rec),
         (Some(url), file) => {
-            let uri = match url.parse::<RedapUri>() {
-                Ok(RedapUri::Proxy(uri)) => uri,
-                Ok(_) => {
-                    return Err(LoggerError::BadUrl {
-                        url: url.to_string(),
-                        why: "not a proxy URL".into(),
-                    });
-                }
-                Err(e) => {
-                    return Err(LoggerError::BadUrl {
-                        url: url.to_string(),
-                        why: e.to_string(),
-                    });
-                }
-            };
+            let uri = proxy_uri(url)?;
             match file {
                 Some(file) => builder.set_sinks((file, GrpcSink::new(uri))),
                 None => builder.set_sinks((GrpcSink::new(uri),)),
@@ -834,6 +849,10 @@ pub fn run(
     let mut logger = Logger::new(opts)?;
     on_ready();
     let mut sent = 0u64;
+    // Samples sent before the last flush that completed with the file still being written,
+    // and why the file stopped being written, if it did.
+    let mut in_file = 0u64;
+    let mut file_error: Option<String> = None;
     let t_start = Instant::now();
     let mut busy = Duration::ZERO;
     let mut last_batch = Instant::now();
@@ -851,8 +870,18 @@ pub fn run(
         if !stopping && last_flush.elapsed() >= opts.flush {
             // A viewer that is gone must not stop the file: report and go on.
             match logger.flush(Duration::from_secs(2)) {
-                Ok(()) => on_flush(sent),
-                Err(e) => eprintln!("valhil-logger: flush: {e}"),
+                Ok(()) => {
+                    if file_error.is_none() {
+                        in_file = sent;
+                    }
+                    on_flush(sent)
+                }
+                Err(e) => {
+                    if file_error.is_none() && is_file_error(&e, opts) {
+                        file_error = Some(e.to_string());
+                    }
+                    eprintln!("valhil-logger: flush: {e}");
+                }
             }
             last_flush = Instant::now();
         }
@@ -868,17 +897,34 @@ pub fn run(
             next_tick = now;
         }
     }
-    if let Err(e) = logger.flush(Duration::from_secs(10)) {
-        eprintln!("valhil-logger: final flush: {e}");
+    match logger.flush(Duration::from_secs(10)) {
+        Ok(()) => {
+            if file_error.is_none() {
+                in_file = sent;
+            }
+        }
+        Err(e) => {
+            if file_error.is_none() && is_file_error(&e, opts) {
+                file_error = Some(e.to_string());
+            }
+            eprintln!("valhil-logger: final flush: {e}");
+        }
     }
     let streams = logger.counts();
-    let samples = streams.iter().map(|s| s.received).sum();
-    let lost = streams.iter().map(|s| s.lost).sum();
+    let samples: u64 = streams.iter().map(|s| s.received).sum();
+    let unwritten = if file_error.is_some() {
+        samples.saturating_sub(in_file)
+    } else {
+        0
+    };
+    let lost = streams.iter().map(|s| s.lost).sum::<u64>() + unwritten;
     let busy_s = busy.as_secs_f64();
     let report = LoggerReport {
         rrd: logger.rrd().to_path_buf(),
         samples,
         lost,
+        unwritten,
+        file_error,
         streams,
         elapsed_s: t_start.elapsed().as_secs_f64(),
         busy_s,
@@ -891,6 +937,19 @@ pub fn run(
     // Dropping the recording finishes the file (footer) before the report is printed.
     drop(logger);
     Ok(report)
+}
+
+/// Whether a failed flush is the file's (its writer stopped: a full disk, an I/O error)
+/// rather than a slow or absent viewer's. Rerun's file writer thread ends at its first write
+/// error, and every later flush says so; a timeout is not a failure of the file.
+fn is_file_error(e: &LoggerError, opts: &LoggerOptions) -> bool {
+    let msg = e.to_string();
+    if msg.contains("timed out") {
+        return false;
+    }
+    opts.connect.is_none()
+        || msg.contains("File-writer")
+        || msg.contains(&opts.rrd.display().to_string())
 }
 
 #[cfg(test)]

@@ -18,9 +18,10 @@ use valhil_runtime::config::Config;
 #[derive(Debug, Parser)]
 #[command(name = "valhil-logger", version)]
 struct Args {
-    /// Run prefix of the services to record (`valhil/<prefix>/<stream>`).
+    /// Run prefix of the services to record (`valhil/<prefix>/<stream>`) [default:
+    /// run.prefix of --config].
     #[arg(long)]
-    prefix: String,
+    prefix: Option<String>,
     /// The .rrd file to write [default: runs/<UTC timestamp>-<airframe>.rrd].
     #[arg(long)]
     rrd: Option<PathBuf>,
@@ -49,6 +50,10 @@ struct Args {
     /// per stream to catch up with.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
     nice: i32,
+    /// Dry run: validate the arguments and the config as a start would, print what was
+    /// checked and exit 0, without opening a service, the file or a viewer.
+    #[arg(long)]
+    check: bool,
 }
 
 /// Lowers this thread's priority to `nice`; every thread started afterwards (the Rerun SDK's
@@ -109,6 +114,14 @@ fn main() -> Result<()> {
         Some(p) => Config::load(p).with_context(|| format!("reading config {}", p.display()))?,
         None => Config::from_toml_str(valhil_runtime::run::SIM_TOML, "deploy/sim.toml")?,
     };
+    let prefix = valhil_runtime::check::standalone_prefix(args.prefix.as_deref(), &cfg)?;
+    if args.check {
+        if let Some(url) = &args.connect {
+            valhil_logger::check_connect_url(url)?;
+        }
+        println!("valhil-logger: check passed (prefix `{prefix}`); nothing was opened");
+        return Ok(());
+    }
     let rrd = args.rrd.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!(
             "{}-{}.rrd",
@@ -116,7 +129,7 @@ fn main() -> Result<()> {
             cfg.run.airframe.name()
         ))
     });
-    let mut opts = LoggerOptions::new(&args.prefix, rrd);
+    let mut opts = LoggerOptions::new(&prefix, rrd);
     opts.connect = args.connect.clone();
     opts.waypoints_m = cfg.mission.waypoints_m.clone();
     opts.altitude_m = cfg.mission.altitude_m;
@@ -147,7 +160,7 @@ fn main() -> Result<()> {
             }
         },
     )
-    .with_context(|| format!("logging run `{}`", args.prefix))?;
+    .with_context(|| format!("logging run `{prefix}`"))?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     }
