@@ -84,14 +84,14 @@ pub mod exit_code {
 }
 
 /// Marks an error of [`run`] that refused the run before any node started (exit status
-/// [`exit_code::REFUSED`]); find it with `e.chain().any(|c| c.is::<StartRefused>())`.
+/// [`exit_code::REFUSED`]): the outermost context of such an error ([`is_start_refused`]).
 #[derive(Debug, thiserror::Error)]
 #[error("valhil run refused to start")]
 pub struct StartRefused;
 
 /// Whether the error `e` from [`run`] is a refused start.
 pub fn is_start_refused(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| c.is::<StartRefused>())
+    e.downcast_ref::<StartRefused>().is_some() || e.chain().any(|c| c.is::<StartRefused>())
 }
 
 /// Loop figures of one node in the summary.

@@ -62,7 +62,8 @@ fn spawn_run(args: &[&str], dir: &Path) -> (Child, PathBuf) {
 
 fn pids_of(pattern: &str) -> Vec<i32> {
     let out = Command::new("pgrep")
-        .args(["-f", pattern])
+        // `--`: a pattern may start with `--prefix`.
+        .args(["-f", "--", pattern])
         .output()
         .expect("pgrep");
     String::from_utf8_lossy(&out.stdout)
