@@ -9,6 +9,7 @@
 //! - [`sensors`]: the controller-side AHRS/GNSS reader, with the frame conventions
 //!   ([`sensors::frames`]) and WGS-84 conversions ([`sensors::geodetic`]) both ends share.
 //! - [`emulated`]: the plant-side emulated ESC and sensor nodes.
+//! - [`sequence`]: lost-message counting from per-sender sequence numbers.
 //! - [`bus_load`]: bus load of the periodic DroneCAN traffic; [`config`]: the configuration
 //!   error type.
 
@@ -19,4 +20,5 @@ pub mod dronecan;
 pub mod emulated;
 pub mod esc;
 pub mod sensors;
+pub mod sequence;
 pub mod tic;

@@ -231,20 +231,36 @@ impl Default for RunConfig {
 }
 
 impl RunConfig {
+    /// The driver configuration of each Tic board (arms 1..4), from `run.tic` and the VAL arm
+    /// range of `plant`.
+    pub fn tic_driver_configs(
+        &self,
+        plant: &PlantParams,
+    ) -> Vec<valhil_drivers::tic::TicDriverConfig> {
+        let tic = &self.tic;
+        (0..4)
+            .map(|i| valhil_drivers::tic::TicDriverConfig {
+                device_number: if tic.compact {
+                    None
+                } else {
+                    Some(tic.device_numbers[i])
+                },
+                steps_per_m: tic.steps_per_m,
+                zero_offset_steps: tic.zero_offset_steps,
+                arm_min_m: plant.arms.l_min_m(),
+                arm_max_m: plant.arms.l_max_m(),
+                response_timeout_ms: tic.response_timeout_ms,
+            })
+            .collect()
+    }
+
     fn validate(&self) -> Result<(), String> {
         let bad = |k: &str, why: String| Err(format!("config key `run.{k}`: {why}"));
-        if !self
-            .prefix
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        // The services' own rule (empty: the supervisor picks `run<pid>`).
+        if !self.prefix.is_empty()
+            && let Err(e) = crate::services::validate_prefix(&self.prefix)
         {
-            return bad(
-                "prefix",
-                format!(
-                    "`{}` may hold only letters, digits, `_` and `-`",
-                    self.prefix
-                ),
-            );
+            return bad("prefix", e.to_string());
         }
         if !(self.payload_kg.is_finite() && self.payload_kg >= 0.0) {
             return bad(
@@ -433,6 +449,7 @@ impl Config {
 
     /// Checks every value; the message names the key.
     pub fn validate(&self) -> Result<(), String> {
+        crate::bounds::check_ranges(self)?;
         self.plant.validate("plant").map_err(|e| e.to_string())?;
         self.control
             .validate("control")
@@ -459,7 +476,8 @@ impl Config {
         if self.sim.control_every == 0 {
             return Err("config key `sim.control_every`: must be >= 1".into());
         }
-        self.run.validate()
+        self.run.validate()?;
+        crate::bounds::check_derived(self)
     }
 
     /// The defaults as a commented-free TOML document (what `valhil config` prints).

@@ -4,6 +4,7 @@
 //! paper's experiments and the `valhil` command line.
 //!
 //! - [`config`]: the TOML configuration, merged over the defaults, errors naming the key.
+//! - [`bounds`]: the range of every numeric config key and what the ranges bound.
 //! - [`sim`]: plant and controllers in lockstep, faster than real time.
 //! - [`experiment`]: Table II, arm selection, payload tracking and the payload sweep.
 //! - [`nodes`]: the real-time nodes of a HIL run (plant, sensors, control, actuators).
@@ -21,6 +22,7 @@ pub mod bench;
 pub mod bench_ipc;
 pub mod bench_logger;
 pub mod bench_loop;
+pub mod bounds;
 pub mod canlog;
 pub mod cli;
 pub mod config;

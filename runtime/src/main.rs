@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
-use valhil_runtime::cli::{Common, ExperimentArgs, load_config, threads};
+use valhil_runtime::cli::{Common, ExperimentArgs, f64_in, load_config, threads, u64_in, usize_in};
 use valhil_runtime::flight_record::NoRecorder;
 
 #[derive(Parser)]
@@ -31,8 +31,8 @@ enum Command {
     Tune {
         #[command(flatten)]
         common: Common,
-        /// Mass at which to tune (kg).
-        #[arg(long, default_value_t = 2.0)]
+        /// Mass at which to tune (kg, 0.01..=100).
+        #[arg(long, default_value_t = 2.0, value_parser = f64_in(0.01, 100.0, "kg"))]
         mass_kg: f64,
     },
     /// Run an emulated device standalone, for other tools.
@@ -132,8 +132,8 @@ enum EmulateWhat {
     /// protocol; compact commands reach every board). Prints the pty path as the first line
     /// on stdout, then serves until killed.
     Tic {
-        /// Number of boards on the line.
-        #[arg(long, default_value_t = 4)]
+        /// Number of boards on the line (1..=128).
+        #[arg(long, default_value_t = 4, value_parser = usize_in(1, 128))]
         devices: usize,
     },
 }
@@ -151,8 +151,8 @@ enum BenchWhat {
     Can {
         #[command(flatten)]
         common: Common,
-        /// Round trips per series.
-        #[arg(long, default_value_t = 2000)]
+        /// Round trips per series (1..=10^7).
+        #[arg(long, default_value_t = 2000, value_parser = usize_in(1, 10_000_000))]
         rounds: usize,
     },
     /// One-way sample latency between two processes: raw iceoryx2, valhil's sample path,
@@ -160,19 +160,19 @@ enum BenchWhat {
     Ipc {
         #[command(flatten)]
         common: Common,
-        /// Round trips per transport.
-        #[arg(long, default_value_t = 20_000)]
+        /// Round trips per transport (1..=10^7).
+        #[arg(long, default_value_t = 20_000, value_parser = usize_in(1, 10_000_000))]
         rounds: usize,
     },
     /// 1 kHz wake jitter of valhil's loop against a bare clock_nanosleep loop, in one run.
     Loop {
         #[command(flatten)]
         common: Common,
-        /// Total time, split between the two loops (s).
-        #[arg(long, default_value_t = 20.0)]
+        /// Total time, split between the two loops (s, 0.1..=600).
+        #[arg(long, default_value_t = 20.0, value_parser = f64_in(0.1, 600.0, "s"))]
         duration_s: f64,
-        /// Loop rate (Hz).
-        #[arg(long, default_value_t = 1000.0)]
+        /// Loop rate (Hz, 1..=10000).
+        #[arg(long, default_value_t = 1000.0, value_parser = f64_in(1.0, 10_000.0, "Hz"))]
         rate_hz: f64,
         /// SCHED_FIFO priority for both loops (0 = none).
         #[arg(long, default_value_t = 0)]
@@ -183,11 +183,11 @@ enum BenchWhat {
     Logger {
         #[command(flatten)]
         common: Common,
-        /// Pairs of runs (one with the logger, one without).
-        #[arg(long, default_value_t = 3)]
+        /// Pairs of runs (one with the logger, one without; 1..=1000).
+        #[arg(long, default_value_t = 3, value_parser = usize_in(1, 1000))]
         pairs: usize,
-        /// Length of each run (s).
-        #[arg(long, default_value_t = 20.0)]
+        /// Length of each run (s, 1..=3600).
+        #[arg(long, default_value_t = 20.0, value_parser = f64_in(1.0, 3600.0, "s"))]
         duration_s: f64,
         /// Fly the loops under SCHED_FIFO at this priority (1 to 99; 0 = the normal
         /// scheduler), as on a companion computer; needs CAP_SYS_NICE or root.
@@ -196,19 +196,19 @@ enum BenchWhat {
         /// One run instead of pairs: the logger started and stopped between phases of it.
         #[arg(long)]
         same_run: bool,
-        /// With --same-run: phases (ABBA: off, on, on, off, ...).
-        #[arg(long, default_value_t = 8)]
+        /// With --same-run: phases (ABBA: off, on, on, off, ...; 1..=1000).
+        #[arg(long, default_value_t = 8, value_parser = usize_in(1, 1000))]
         phases: usize,
-        /// With --same-run: length of each phase (s).
-        #[arg(long, default_value_t = 10.0)]
+        /// With --same-run: length of each phase (s, 1..=3600).
+        #[arg(long, default_value_t = 10.0, value_parser = f64_in(1.0, 3600.0, "s"))]
         phase_s: f64,
     },
     /// Closed-loop steps per second on one thread, and the default sweep's wall time.
     Sim {
         #[command(flatten)]
         common: Common,
-        /// Steps timed per airframe.
-        #[arg(long, default_value_t = 2_000_000)]
+        /// Steps timed per airframe (1..=10^10).
+        #[arg(long, default_value_t = 2_000_000, value_parser = u64_in(1, 10_000_000_000))]
         steps: u64,
     },
 }

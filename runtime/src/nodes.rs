@@ -522,6 +522,50 @@ impl TargetResend {
     }
 }
 
+/// Sets up the Tic boards: a driver per board, energized, out of safe start, with the
+/// stepper limits set, and a status read answered (a few tries, as a loaded machine can miss
+/// one response). The error names the arm.
+fn tic_init(
+    ports: Vec<SharedPort<serialport::TTYPort>>,
+    configs: Vec<TicDriverConfig>,
+    max_speed_m_s: f64,
+    max_accel_m_s2: f64,
+) -> Result<Vec<TicDriver<SharedPort<serialport::TTYPort>>>> {
+    let mut drivers = Vec::new();
+    for (i, (port, c)) in ports.into_iter().zip(configs).enumerate() {
+        let arm = i + 1;
+        let fail =
+            |e: valhil_drivers::tic::TicError| anyhow::anyhow!("Tic board of arm {arm}: {e}");
+        let mut d = TicDriver::new(port, c).map_err(fail)?;
+        d.energize_and_exit_safe_start().map_err(fail)?;
+        if max_speed_m_s.is_finite() {
+            d.set_max_speed_m_s(max_speed_m_s)
+                .map_err(fail)
+                .context("config key plant.stepper.max_speed_m_s")?;
+        }
+        if max_accel_m_s2.is_finite() {
+            d.set_max_accel_m_s2(max_accel_m_s2)
+                .map_err(fail)
+                .context("config key plant.stepper.max_accel_m_s2")?;
+            d.set_max_decel_m_s2(max_accel_m_s2)
+                .map_err(fail)
+                .context("config key plant.stepper.max_accel_m_s2")?;
+        }
+        let mut answered = d.read_status().map(|_| ());
+        for _ in 1..TIC_FAILURES_FOR_FAULT {
+            if answered.is_ok() {
+                break;
+            }
+            answered = d.read_status().map(|_| ());
+        }
+        answered
+            .map_err(fail)
+            .context("the board does not answer")?;
+        drivers.push(d);
+    }
+    Ok(drivers)
+}
+
 fn tic_thread(
     ports: Vec<SharedPort<serialport::TTYPort>>,
     configs: Vec<TicDriverConfig>,
@@ -529,24 +573,20 @@ fn tic_thread(
     max_accel_m_s2: f64,
     shared: Arc<Mutex<TicShared>>,
     stop: Arc<AtomicBool>,
+    started: std::sync::mpsc::SyncSender<std::result::Result<(), String>>,
 ) -> Result<()> {
-    let mut drivers = Vec::new();
-    for (port, c) in ports.into_iter().zip(configs) {
-        let mut d = TicDriver::new(port, c).map_err(|e| anyhow::anyhow!("{e}"))?;
-        d.energize_and_exit_safe_start()
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        if max_speed_m_s.is_finite() {
-            d.set_max_speed_m_s(max_speed_m_s)
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+    // The set-up's outcome goes to the actuators node before its loop starts: a board that
+    // cannot be set up is a start failure of the node, never a silently dead thread.
+    let mut drivers = match tic_init(ports, configs, max_speed_m_s, max_accel_m_s2) {
+        Ok(d) => {
+            let _ = started.send(Ok(()));
+            d
         }
-        if max_accel_m_s2.is_finite() {
-            d.set_max_accel_m_s2(max_accel_m_s2)
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
-            d.set_max_decel_m_s2(max_accel_m_s2)
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+        Err(e) => {
+            let _ = started.send(Err(format!("{e:#}")));
+            return Err(e);
         }
-        drivers.push(d);
-    }
+    };
     let mut lp = FixedRateLoop::builder()
         .rate_hz(100.0)
         .miss_policy(MissPolicy::Skip)
@@ -662,28 +702,40 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
         let ports: Vec<SharedPort<serialport::TTYPort>> = (0..4)
             .map(|i| opened[if opened.len() == 4 { i } else { 0 }].clone())
             .collect();
-        let configs: Vec<TicDriverConfig> = (0..4)
-            .map(|i| TicDriverConfig {
-                device_number: if tic.compact {
-                    None
-                } else {
-                    Some(tic.device_numbers[i])
-                },
-                steps_per_m: tic.steps_per_m,
-                zero_offset_steps: tic.zero_offset_steps,
-                arm_min_m: cfg.plant.arms.l_min_m(),
-                arm_max_m: cfg.plant.arms.l_max_m(),
-                response_timeout_ms: tic.response_timeout_ms,
-            })
-            .collect();
+        let configs = cfg.run.tic_driver_configs(&cfg.plant);
         let (sh, st) = (shared.clone(), ctx.stop.clone());
         let (vmax, amax) = (
             cfg.plant.stepper.max_speed_m_s,
             cfg.plant.stepper.max_accel_m_s2,
         );
-        tic_handle = Some(std::thread::spawn(move || {
-            tic_thread(ports, configs, vmax, amax, sh, st)
-        }));
+        let (started_tx, started_rx) = std::sync::mpsc::sync_channel(1);
+        let handle =
+            std::thread::spawn(move || tic_thread(ports, configs, vmax, amax, sh, st, started_tx));
+        // Wait for the boards before the loop starts. Bounded: each exchange of the set-up
+        // waits at most run.tic.response_timeout_ms (<= 10 s by its range).
+        let per_board_ms = tic
+            .response_timeout_ms
+            .saturating_mul(u64::from(TIC_FAILURES_FOR_FAULT) + 1);
+        let wait = Duration::from_millis(per_board_ms.saturating_mul(4)) + Duration::from_secs(5);
+        match started_rx.recv_timeout(wait) {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                let _ = handle.join();
+                anyhow::bail!("the Tic boards failed to start: {e}");
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                let _ = handle.join();
+                anyhow::bail!("the Tic boards failed to start: the Tic thread panicked");
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                ctx.stop.store(true, Ordering::SeqCst);
+                anyhow::bail!(
+                    "the Tic boards failed to start: no outcome within {} s",
+                    wait.as_secs()
+                );
+            }
+        }
+        tic_handle = Some(handle);
     }
 
     let mut lp = ctx.fixed_loop(cfg.run.rates.actuators_hz)?;

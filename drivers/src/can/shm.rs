@@ -30,7 +30,10 @@
 //! sender's next frame arrives and adds the gap to [`BusStats::overruns`]; frames dropped at a
 //! full local queue are counted at once. Frames lost at the very end of a sender's stream (no
 //! later frame arrives), or before the first frame of a sender reaches a receiver, are therefore
-//! not counted. Samples with an identifier beyond 29 bits or
+//! not counted. Gaps follow [`crate::sequence::sequence_gap`] (modulo 2^64, a step backwards
+//! is a restarted sender, never an overflow), and each participant tracks the last
+//! [`MAX_SENDERS`] senders it saw (a bounded table; evictions are counted in
+//! [`ShmBus::evicted_senders`]). Samples with an identifier beyond 29 bits or
 //! a length above 8 are dropped and counted as [`BusStats::error_frames`].
 //!
 //! # How it differs from a real CAN bus
@@ -46,9 +49,12 @@
 //!
 //! # Resources
 //!
-//! iceoryx2 keeps the service in `/dev/shm` (files named with its `iox2_` prefix, or the one
-//! set with [`BusOptions::shm_file_prefix`], and a hash of the service name) and in
-//! `/tmp/iceoryx2`; the last participant to leave removes them. The
+//! iceoryx2 keeps the service in `/dev/shm` (files named with valhil's bus prefix
+//! [`BusOptions::DEFAULT_SHM_FILE_PREFIX`], `valhil_bus_`, or the one set with
+//! [`BusOptions::shm_file_prefix`], and a hash of the service name) and in `/tmp/iceoryx2`; the
+//! last participant to leave removes them. The default prefix has the form of a valhil run's
+//! (`valhil_<run>_`, run `bus`), so `valhil clean` finds the files a killed participant left
+//! and removes them with the other runs'. The
 //! participant's node is created with iceoryx2's signal handling disabled (a library must not
 //! swallow `SIGINT`); resources of processes that died are cleaned up by the next participant
 //! that opens the service.
@@ -66,7 +72,7 @@
 //! assert_eq!(a.try_recv().unwrap(), None); // no echo of own frames
 //! ```
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
@@ -81,6 +87,7 @@ use super::{
     BusOptions, BusStats, CanBus, CanError, CanFrame, EXTENDED_ID_MAX, TimestampedFrame,
     monotonic_ns,
 };
+use crate::sequence::SequenceTable;
 
 /// The iceoryx2 service flavour: inter-process, with thread-safe ports so a bus is `Send`.
 pub type ShmService = ipc_threadsafe::Service;
@@ -101,6 +108,10 @@ pub struct ShmSample {
 }
 
 static NEXT_LOCAL_ID: AtomicU32 = AtomicU32::new(0);
+
+/// Most senders whose sequence numbers one participant tracks (for loss counting); the least
+/// recently seen is dropped to make room (see [`ShmBus::evicted_senders`]).
+pub const MAX_SENDERS: usize = 64;
 
 /// A sender id unique among the live participants of one machine: process id and a counter.
 fn new_sender_id() -> u64 {
@@ -135,7 +146,7 @@ pub struct ShmBus {
     service: String,
     sender_id: u64,
     next_sequence: u64,
-    last_sequence: HashMap<u64, u64>,
+    last_sequence: SequenceTable<u64>,
     queue: VecDeque<TimestampedFrame>,
     capacity: usize,
     stats: BusStats,
@@ -242,7 +253,7 @@ impl ShmBus {
             service,
             sender_id: new_sender_id(),
             next_sequence: 0,
-            last_sequence: HashMap::new(),
+            last_sequence: SequenceTable::new(MAX_SENDERS),
             queue: VecDeque::with_capacity(capacity),
             capacity,
             stats: BusStats::default(),
@@ -252,6 +263,13 @@ impl ShmBus {
     /// The iceoryx2 service name of this bus (`<prefix>/<name>`).
     pub fn service(&self) -> &str {
         &self.service
+    }
+
+    /// Senders dropped from this participant's per-sender sequence table (it holds the last
+    /// [`MAX_SENDERS`] senders seen; one that comes back after eviction starts afresh, its
+    /// first gap uncounted).
+    pub fn evicted_senders(&self) -> u64 {
+        self.last_sequence.evicted()
     }
 
     /// This participant's sender id as carried in its [`ShmSample`]s.
@@ -276,11 +294,8 @@ impl ShmBus {
             self.stats.error_frames += 1;
             return;
         }
-        if let Some(last) = self.last_sequence.insert(s.sender_id, s.sequence)
-            && s.sequence > last.wrapping_add(1)
-        {
-            self.stats.overruns += s.sequence - last - 1;
-        }
+        let gap = self.last_sequence.observe(s.sender_id, s.sequence);
+        self.stats.overruns = self.stats.overruns.saturating_add(gap);
         if self.queue.len() >= self.capacity {
             self.stats.overruns += 1;
             return;

@@ -139,7 +139,7 @@ impl Default for BusOptions {
             service_prefix: Self::DEFAULT_SERVICE_PREFIX.to_string(),
             rx_queue: Self::DEFAULT_RX_QUEUE,
             max_participants: Self::DEFAULT_MAX_PARTICIPANTS,
-            shm_file_prefix: None,
+            shm_file_prefix: Some(Self::DEFAULT_SHM_FILE_PREFIX.to_string()),
         }
     }
 }
@@ -151,8 +151,12 @@ impl BusOptions {
     pub const DEFAULT_RX_QUEUE: usize = 512;
     /// Default maximum number of participants of one shm bus.
     pub const DEFAULT_MAX_PARTICIPANTS: usize = 16;
+    /// Default prefix of the shm bus's iceoryx2 files: that of valhil run `bus`, so that
+    /// `valhil clean` finds and removes what a killed participant left (see [`super::shm`]).
+    pub const DEFAULT_SHM_FILE_PREFIX: &'static str = "valhil_bus_";
 
-    /// The defaults: prefix `valhil/can`, 512-frame receive queues, up to 16 participants.
+    /// The defaults: prefix `valhil/can`, 512-frame receive queues, up to 16 participants,
+    /// iceoryx2 files prefixed `valhil_bus_`.
     pub fn new() -> Self {
         Self::default()
     }
@@ -178,7 +182,7 @@ impl BusOptions {
     }
 
     /// Sets the prefix of every file iceoryx2 creates for shm buses (in `/dev/shm` and
-    /// `/tmp/iceoryx2`) instead of iceoryx2's default `iox2_`. Participants only meet when they
+    /// `/tmp/iceoryx2`) instead of [`Self::DEFAULT_SHM_FILE_PREFIX`]. Participants only meet when they
     /// use the same file prefix; a distinct one isolates a run completely and makes its files
     /// easy to find. Letters, digits, `_`, `-` and `.` only.
     ///
@@ -190,7 +194,7 @@ impl BusOptions {
         self
     }
 
-    /// The iceoryx2 file prefix, when one was set.
+    /// The iceoryx2 file prefix (`None`: iceoryx2's own default, `iox2_`).
     pub fn get_shm_file_prefix(&self) -> Option<&str> {
         self.shm_file_prefix.as_deref()
     }

@@ -35,11 +35,12 @@ pub mod schema;
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use rerun::external::re_uri::RedapUri;
-use rerun::sink::{FileSink, GrpcSink};
+use rerun::log::{ChunkBatcherConfig, LogMsg};
+use rerun::sink::{FileSink, GrpcSink, GrpcSinkConnectionState, LogSink, SinkFlushError};
 use rerun::{RecordingStream, RecordingStreamBuilder, TimeColumn};
 use serde::Serialize;
 use valhil_runtime::samples::{
@@ -811,20 +812,122 @@ pub(crate) fn open_sinks(
                     });
                 }
             };
-            match file {
-                Some(file) => builder.set_sinks((file, GrpcSink::new(uri))),
-                None => builder.set_sinks((GrpcSink::new(uri),)),
-            }
-            .map_err(LoggerError::rec)
+            let viewer: Box<dyn LogSink> = Box::new(ViewerSink::new(GrpcSink::new(uri), url));
+            let sinks = match file {
+                Some(file) => vec![Box::new(file) as Box<dyn LogSink>, viewer],
+                None => vec![viewer],
+            };
+            builder.set_sinks(sinks).map_err(LoggerError::rec)
         }
     }
 }
+
+/// Messages and flushes a [`ViewerSink`] hands to a viewer it has not reached yet: well below
+/// the 100 commands the Rerun gRPC client queues before `send` and `flush` block for good.
+pub const VIEWER_BACKLOG: u64 = 50;
+
+/// The live viewer's sink: Rerun's [`GrpcSink`], kept from ever blocking the logger.
+///
+/// Rerun's client queues at most 100 commands while it is not connected, and then blocks every
+/// `send` and `flush` (and its drop) until a viewer appears, possibly forever: an unreachable
+/// viewer stalled the logger's loop, so it ignored SIGTERM and was killed without a report.
+/// This sink forwards everything while connected, at most [`VIEWER_BACKLOG`] messages and
+/// flushes while still connecting, and drops the rest (counted, with one warning on stderr):
+/// an unreachable viewer costs a warning, never the file or the shutdown.
+struct ViewerSink {
+    inner: GrpcSink,
+    url: String,
+    /// Messages and flushes forwarded while not connected.
+    backlog: AtomicU64,
+    /// Messages not sent to the viewer.
+    dropped: AtomicU64,
+    warned: AtomicBool,
+}
+
+impl ViewerSink {
+    fn new(inner: GrpcSink, url: &str) -> Self {
+        Self {
+            inner,
+            url: url.to_string(),
+            backlog: AtomicU64::new(0),
+            dropped: AtomicU64::new(0),
+            warned: AtomicBool::new(false),
+        }
+    }
+
+    /// Whether one more message or flush may go to the client without blocking.
+    fn may_forward(&self) -> bool {
+        match self.inner.status() {
+            GrpcSinkConnectionState::Connected => true,
+            GrpcSinkConnectionState::Connecting { .. } => {
+                self.backlog.fetch_add(1, Ordering::SeqCst) < VIEWER_BACKLOG
+            }
+            GrpcSinkConnectionState::Disconnected(_) => false,
+        }
+    }
+
+    fn warn(&self) {
+        if !self.warned.swap(true, Ordering::SeqCst) {
+            eprintln!(
+                "valhil-logger: warning: the viewer at {} is not reachable; live data to it is dropped (the file is complete)",
+                self.url
+            );
+        }
+    }
+}
+
+impl LogSink for ViewerSink {
+    fn send(&self, msg: LogMsg) {
+        if self.may_forward() {
+            self.inner.send(msg);
+        } else {
+            self.dropped.fetch_add(1, Ordering::SeqCst);
+            self.warn();
+        }
+    }
+
+    fn flush_blocking(&self, timeout: Duration) -> Result<(), SinkFlushError> {
+        if self.may_forward() {
+            self.inner.flush_blocking(timeout)
+        } else {
+            self.warn();
+            Err(SinkFlushError::failed(format!(
+                "the viewer at {} is not reachable ({} messages dropped)",
+                self.url,
+                self.dropped.load(Ordering::SeqCst)
+            )))
+        }
+    }
+
+    fn default_batcher_config(&self) -> ChunkBatcherConfig {
+        self.inner.default_batcher_config()
+    }
+}
+
+impl Drop for ViewerSink {
+    fn drop(&mut self) {
+        let n = self.dropped.load(Ordering::SeqCst);
+        if n > 0 {
+            eprintln!(
+                "valhil-logger: warning: {n} messages were not sent to the viewer at {}",
+                self.url
+            );
+        }
+    }
+}
+
+/// Longest wait for the final flush after a stop (file and viewer).
+pub const FINAL_FLUSH_TIMEOUT: Duration = Duration::from_secs(5);
+/// Longest wait for the recording to finish (the file's footer) after the final flush.
+pub const FINISH_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Runs the logger until `stop` is set: drains every tick, sends every batch, flushes every
 /// flush period; on stop, drains and sends once more, flushes and returns the report.
 /// `on_ready` is called once the subscribers are connected and the recording is open;
 /// `on_flush(n)` after every periodic flush that completed, with `n` the samples received and
 /// sent to the recording before it (all of them are in the file and the viewer by then).
+/// After the stop, the final flush and the finishing of the file each wait a bounded time
+/// ([`FINAL_FLUSH_TIMEOUT`], [`FINISH_TIMEOUT`]).
 pub fn run(
     opts: &LoggerOptions,
     stop: Arc<AtomicBool>,
@@ -868,7 +971,7 @@ pub fn run(
             next_tick = now;
         }
     }
-    if let Err(e) = logger.flush(Duration::from_secs(10)) {
+    if let Err(e) = logger.flush(FINAL_FLUSH_TIMEOUT) {
         eprintln!("valhil-logger: final flush: {e}");
     }
     let streams = logger.counts();
@@ -888,8 +991,23 @@ pub fn run(
             0.0
         },
     };
-    // Dropping the recording finishes the file (footer) before the report is printed.
-    drop(logger);
+    // Dropping the recording finishes the file (footer) before the report is printed; in a
+    // thread of its own, waited for at most FINISH_TIMEOUT, so that a sink that hangs cannot
+    // keep the logger from exiting with its report.
+    let Logger { rec, .. } = logger;
+    let (done_tx, done_rx) = std::sync::mpsc::channel();
+    let finisher = std::thread::Builder::new()
+        .name("rrd-finish".into())
+        .spawn(move || {
+            drop(rec);
+            let _ = done_tx.send(());
+        });
+    if finisher.is_ok() && done_rx.recv_timeout(FINISH_TIMEOUT).is_err() {
+        eprintln!(
+            "valhil-logger: warning: finishing the recording took over {} s; exiting without it (the file may lack its last second)",
+            FINISH_TIMEOUT.as_secs()
+        );
+    }
     Ok(report)
 }
 

@@ -100,6 +100,7 @@ use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use serde::Serialize;
+use valhil_drivers::sequence::SequenceTable;
 
 use crate::samples::{NodeId, Sample, SampleKind, now_ns};
 
@@ -543,7 +544,7 @@ impl ServiceSet {
             subscriber,
             _factory: factory,
             service,
-            last_sequence: Vec::new(),
+            last_sequence: SequenceTable::new(MAX_TRACKED_PUBLISHERS),
             last: None,
             stats: SubscriberStats::default(),
         })
@@ -677,6 +678,10 @@ impl<T: Sample> WrittenSample<'_, T> {
     }
 }
 
+/// Most publishers of one stream whose sequence numbers a subscriber tracks (publishers that
+/// come and go each get a new id); the least recently seen is dropped to make room.
+pub const MAX_TRACKED_PUBLISHERS: usize = 64;
+
 /// What a subscriber has seen so far.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct SubscriberStats {
@@ -694,8 +699,9 @@ pub struct SampleSubscriber<T: Sample> {
     subscriber: Subscriber<Flavour, T, ()>,
     _factory: PortFactory<Flavour, T, ()>,
     service: String,
-    /// Last sequence number seen per publisher (by iceoryx2 publisher id).
-    last_sequence: Vec<(u128, u64)>,
+    /// Last sequence number seen per publisher (by iceoryx2 publisher id), for the last
+    /// [`MAX_TRACKED_PUBLISHERS`] publishers seen.
+    last_sequence: SequenceTable<u128>,
     last: Option<T>,
     stats: SubscriberStats,
 }
@@ -742,16 +748,9 @@ impl<T: Sample> SampleSubscriber<T> {
         let origin = sample.header().publisher_id().value();
         drop(sample);
         let seq = value.sequence();
-        // Few publishers per stream (usually one): a linear scan beats hashing.
-        match self.last_sequence.iter_mut().find(|(id, _)| *id == origin) {
-            Some((_, prev)) => {
-                if seq > prev.wrapping_add(1) {
-                    self.stats.lost += seq - *prev - 1;
-                }
-                *prev = seq;
-            }
-            None => self.last_sequence.push((origin, seq)),
-        }
+        // The drivers' one rule: modulo 2^64, a step back is a restarted publisher; bounded.
+        let gap = self.last_sequence.observe(origin, seq);
+        self.stats.lost = self.stats.lost.saturating_add(gap);
         self.stats.received += 1;
         self.last = Some(value);
         Ok(Some(value))
