@@ -64,17 +64,16 @@ impl<K: Copy + Eq> SequenceTable<K> {
             slot.2 = now;
             return gap;
         }
-        if self.slots.len() >= self.capacity {
-            if let Some(oldest) = self
+        if self.slots.len() >= self.capacity
+            && let Some(oldest) = self
                 .slots
                 .iter()
                 .enumerate()
                 .min_by_key(|(_, s)| s.2)
                 .map(|(i, _)| i)
-            {
-                self.slots.swap_remove(oldest);
-                self.evicted = self.evicted.saturating_add(1);
-            }
+        {
+            self.slots.swap_remove(oldest);
+            self.evicted = self.evicted.saturating_add(1);
         }
         self.slots.push((sender, seq, now));
         0

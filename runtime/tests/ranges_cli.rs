@@ -68,10 +68,7 @@ fn experiment_options_out_of_range_are_refused_by_name() {
         ],
         &["--sweep-step-kg", "at most 10000"],
     );
-    refused(
-        &["tune", "--mass-kg=-1"],
-        &["--mass-kg", "[0.01, 100] kg"],
-    );
+    refused(&["tune", "--mass-kg=-1"], &["--mass-kg", "[0.01, 100] kg"]);
     refused(
         &["bench", "loop", "--duration-s", "inf"],
         &["--duration-s", "inf"],
