@@ -826,8 +826,7 @@ fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()>
             ..RtConfig::default()
         };
         let (started_tx, started_rx) = std::sync::mpsc::sync_channel(1);
-        let handle =
-            std::thread::spawn(move || {
+        let handle = std::thread::spawn(move || {
             tic_thread(
                 ports, configs, vmax, amax, sh, st, tic_rt, rt_tx, neutral, started_tx,
             )
