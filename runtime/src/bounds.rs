@@ -70,7 +70,7 @@ pub const RANGES: &[(&str, Range)] = &[
     ("plant.arms.fixed_arm_m", r(0.001, 10.0, "m")),
     ("plant.arms.motor_diameter_m", r(0.0, 1.0, "m")),
     ("plant.arms.slide_margin_m", r(0.0, 10.0, "m")),
-    ("plant.arms.dl", r(0.0, 1.0, "")),
+    ("plant.arms.dl", r(0.001, 1.0, "")),
     ("plant.rotor.time_constant_s", r(0.0, 10.0, "s")),
     ("plant.stepper.max_speed_m_s", r(1e-6, f64::INFINITY, "m/s")),
     (

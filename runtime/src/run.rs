@@ -105,7 +105,9 @@ pub struct NodeFailedAtStart;
 
 /// Whether the error `e` from [`run`] is a node that failed at start.
 pub fn is_node_failed_at_start(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| c.is::<NodeFailedAtStart>())
+    // anyhow's downcast looks through every layer of context, which `chain()` with `is`
+    // does not (each layer is a private wrapper type there).
+    e.downcast_ref::<NodeFailedAtStart>().is_some()
 }
 
 /// The exit status for an error returned by [`run`].

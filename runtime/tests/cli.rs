@@ -127,7 +127,10 @@ fn bad_config_is_a_clear_error() {
     );
     let (ok, _, stderr) = valhil(&["experiment", "payload-tracking", "--mass-kg=-1"]);
     assert!(!ok);
-    assert!(stderr.contains("mass_kg"), "{stderr}");
+    assert!(
+        stderr.contains("--mass-kg") && stderr.contains("-1") && stderr.contains("[0.01, 100]"),
+        "the option, its value and its range: {stderr}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -119,6 +119,17 @@ impl Run {
             .unwrap_or_else(|e| panic!("summary JSON ({e}); stderr:\n{log}"));
         (doc, log)
     }
+
+    /// Waits for a run that ended by itself and gives its exit status and stderr.
+    fn finish_ended(mut self) -> (Option<i32>, String) {
+        let child = self.child.take().expect("running");
+        let out = child.wait_with_output().unwrap();
+        let mut log = std::mem::take(&mut self.log);
+        while let Ok(l) = self.stderr.recv_timeout(Duration::from_secs(5)) {
+            log.push(l);
+        }
+        (out.status.code(), log.join("\n"))
+    }
 }
 
 impl Drop for Run {
@@ -613,16 +624,20 @@ fn strict_realtime_refused_by_the_system_fails_the_start_naming_the_key() {
         err.contains("run.realtime.control") && err.contains("SCHED_FIFO priority 10"),
         "{err}"
     );
-    // The run: its control node fails to start, and the run ends on that by itself.
+    // The run: its control node fails to start, so the whole run fails at start (every node
+    // stopped and reaped) with the node-failure status and the key named.
     let mut run = Run::start_with(no_nice(), &dir, &cfg, &bus, &["--duration", "120"]);
     wait_for("the run to end", t0, &mut || run.ended());
-    let (doc, log) = run.finish();
+    let (code, log) = run.finish_ended();
     assert!(
-        log.contains("run.realtime.control") && log.contains("the control node exited"),
+        log.contains("run.realtime.control") && log.contains("the control node failed at start"),
         "{log}"
     );
-    assert!(doc["node_failures"].as_u64().unwrap() >= 1, "{doc}");
-    assert_eq!(doc["reached_altitude"], false, "{doc}");
+    assert_eq!(
+        code,
+        Some(valhil_runtime::run::exit_code::NODE_FAILURE),
+        "{log}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

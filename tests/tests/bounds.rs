@@ -50,8 +50,6 @@ fn a_tic_setup_failure_is_a_start_failure_of_the_run() {
         .output()
         .expect("spawn valhil run");
     let stderr = String::from_utf8_lossy(&out.stderr);
-    let doc: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("one JSON summary on stdout ({e}); stderr: {stderr}"));
     assert!(
         stderr.contains("the Tic boards failed to start")
             && stderr.contains("plant.stepper.max_speed_m_s")
@@ -59,13 +57,24 @@ fn a_tic_setup_failure_is_a_start_failure_of_the_run() {
         "the actuators node names the failure: {stderr}"
     );
     assert!(
-        stderr.contains("the actuators node exited"),
+        stderr.contains("the actuators node failed at start"),
         "the supervisor saw the start failure: {stderr}"
     );
-    assert!(doc["node_failures"].as_u64().unwrap() >= 1, "{doc}");
-    // No ESC command (uavcan.equipment.esc.RPMCommand, 1031) ever reached the bus.
-    let path = doc["candump"].as_str().expect("the run's candump log");
-    let text = std::fs::read_to_string(path).unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(valhil_runtime::run::exit_code::NODE_FAILURE),
+        "a start failure is a node failure: {stderr}"
+    );
+    // No ESC command (uavcan.equipment.esc.RPMCommand, 1031) ever reached the bus: the run's
+    // candump log (runs/<stamp>-val.candump below the directory it ran in).
+    let logs: Vec<PathBuf> = std::fs::read_dir(dir.join("runs"))
+        .expect("the run's folder")
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "candump"))
+        .collect();
+    assert_eq!(logs.len(), 1, "one candump log: {logs:?}");
+    let text = std::fs::read_to_string(&logs[0]).unwrap();
     let lines = valhil_drivers::can::candump::read_log(text.as_bytes()).unwrap();
     let commands = lines
         .iter()

@@ -27,6 +27,12 @@ fn own_bus(dir: &std::path::Path) -> String {
 }
 
 fn run_json(args: &[&str], dir: &std::path::Path) -> Value {
+    run_json_with_status(args, dir, valhil_runtime::run::exit_code::OK)
+}
+
+/// Runs `valhil run` and asserts its exit status (`valhil_runtime::run::exit_code`) before
+/// reading its summary.
+fn run_json_with_status(args: &[&str], dir: &std::path::Path, status: i32) -> Value {
     let out = Command::new(valhil_bin())
         .arg("run")
         .args(args)
@@ -36,7 +42,11 @@ fn run_json(args: &[&str], dir: &std::path::Path) -> Value {
         .output()
         .expect("spawn valhil run");
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "valhil run failed: {stderr}");
+    assert_eq!(
+        out.status.code(),
+        Some(status),
+        "valhil run's exit status: {stderr}"
+    );
     serde_json::from_slice(&out.stdout)
         .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"))
 }
@@ -144,9 +154,15 @@ fn check_candump(doc: &Value, dir: &std::path::Path) {
 fn standard_at_3_37_kg_does_not_track() {
     let _one = serial();
     let dir = scratch("std");
-    let doc = run_json(&["--airframe", "standard"], &dir);
+    // It loses the path, and at 3.37 kg it falls: the run ends on the crash with status 5.
+    let doc = run_json_with_status(
+        &["--airframe", "standard"],
+        &dir,
+        valhil_runtime::run::exit_code::CRASH,
+    );
     assert_eq!(doc["airframe"], "standard");
     assert_eq!(doc["tracks"], false, "{doc}");
+    assert_eq!(doc["crashed"], true, "{doc}");
     check_loops(&doc);
     std::fs::remove_dir_all(&dir).ok();
 }

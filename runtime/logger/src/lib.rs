@@ -1007,8 +1007,11 @@ pub fn run(
             }
         }
         Err(e) => {
-            if file_error.is_none() && is_file_error(&e, opts) {
-                file_error = Some(e.to_string());
+            // Without a viewer every sink is the file: a final flush that did not complete
+            // (a timeout included) leaves what was sent since the last good flush unconfirmed,
+            // and that counts as unwritten, never as a complete file.
+            if file_error.is_none() && (opts.connect.is_none() || is_file_error(&e, opts)) {
+                file_error = Some(format!("final flush: {e}"));
             }
             eprintln!("valhil-logger: final flush: {e}");
         }
