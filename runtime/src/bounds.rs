@@ -110,7 +110,7 @@ pub const RANGES: &[(&str, Range)] = &[
     ("sim.dt_s", r(1e-5, 0.1, "s")),
     ("sim.control_every", r(1.0, 1000.0, "")),
     ("run.payload_kg", r(0.0, 100.0, "kg")),
-    ("run.watchdog_timeout_s", r(0.001, 1.0, "s")),
+    ("run.watchdog_timeout_s", r(0.001, 10.0, "s")),
     ("run.max_restarts", r(0.0, 100.0, "")),
     ("run.restart_delay_s", r(0.0, 60.0, "s")),
     ("run.rates.plant_hz", r(1.0, 10_000.0, "Hz")),
@@ -342,9 +342,9 @@ fn duration(what: &str, s: f64) -> Result<Duration, String> {
 pub fn check_bounded(cfg: &Config) -> Result<(), String> {
     let run = &cfg.run;
     let watchdog = duration("run.watchdog_timeout_s", run.watchdog_timeout_s)?;
-    if watchdog.is_zero() || watchdog > Duration::from_secs(1) {
+    if watchdog.is_zero() || watchdog > Duration::from_secs(10) {
         return Err(format!(
-            "run.watchdog_timeout_s: {watchdog:?} is not within (0, 1] s"
+            "run.watchdog_timeout_s: {watchdog:?} is not within (0, 10] s"
         ));
     }
     duration("run.restart_delay_s", run.restart_delay_s)?;
