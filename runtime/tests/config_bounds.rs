@@ -156,7 +156,7 @@ fn the_found_values_give_errors_naming_key_value_and_range() {
         (
             "[run]\nwatchdog_timeout_s = 1e10\n",
             "run.watchdog_timeout_s",
-            "[0.001, 1] s",
+            "[0.001, 10] s",
         ),
         (
             "[run.tic]\nresponse_timeout_ms = 9223372036854775807\n",
