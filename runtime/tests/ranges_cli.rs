@@ -113,7 +113,7 @@ fn config_keys_out_of_range_are_refused_before_anything_runs() {
         (
             "[run]\nwatchdog_timeout_s = 1e10\n",
             "run.watchdog_timeout_s",
-            "[0.001, 1] s",
+            "[0.001, 10] s",
         ),
         (
             "[run.tic]\nresponse_timeout_ms = 9000000000000000000\n",
