@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 /// The `valhil` binary: `$VALHIL_BIN`, or the one cargo built next to this test binary
-/// (`cargo test --workspace` builds it, since `valhil-runtime` has integration tests).
+/// (`cargo test --workspace` builds it, since `valhil-cli` has integration tests).
 pub fn valhil_bin() -> PathBuf {
     if let Some(p) = std::env::var_os("VALHIL_BIN") {
         return PathBuf::from(p);

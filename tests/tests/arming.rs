@@ -11,8 +11,8 @@ use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use valhil_runtime::samples::{ActuatorCommand, Event, NodeId, PlantTruth, event_code, now_ns};
-use valhil_runtime::services::{ServiceSet, Stream};
+use valhil_core::ipc::samples::{ActuatorCommand, Event, NodeId, PlantTruth, event_code, now_ns};
+use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::valhil_bin;
 
 /// One HIL run at a time from this file: each is a handful of real-time processes.
@@ -194,7 +194,7 @@ fn arm_refusal(prefix: &str, transient: &[&str], t0: Instant) -> String {
 
 /// Waits for an event of `code` from `node` and returns its text.
 fn wait_event(
-    events: &mut valhil_runtime::services::SampleSubscriber<Event>,
+    events: &mut valhil_core::ipc::services::SampleSubscriber<Event>,
     node: NodeId,
     code: u32,
     what: &str,
@@ -540,7 +540,7 @@ fn realtime_priority_is_applied_to_the_control_loop() {
     );
     // Summaries carry the latest health: let every node publish one first.
     let mut health = s
-        .subscriber::<valhil_runtime::samples::LoopHealth>(Stream::Health(NodeId::Control))
+        .subscriber::<valhil_core::ipc::samples::LoopHealth>(Stream::Health(NodeId::Control))
         .unwrap();
     let mut h = None;
     wait_for("the control loop's health", t0, &mut || {
@@ -556,7 +556,7 @@ fn realtime_priority_is_applied_to_the_control_loop() {
         "{h:?}"
     );
     let mut sensors_health = s
-        .subscriber::<valhil_runtime::samples::LoopHealth>(Stream::Health(NodeId::Sensors))
+        .subscriber::<valhil_core::ipc::samples::LoopHealth>(Stream::Health(NodeId::Sensors))
         .unwrap();
     let mut hs = None;
     wait_for("the sensors loop's health", t0, &mut || {
@@ -635,7 +635,7 @@ fn strict_realtime_refused_by_the_system_fails_the_start_naming_the_key() {
     );
     assert_eq!(
         code,
-        Some(valhil_runtime::run::exit_code::NODE_FAILURE),
+        Some(valhil_core::supervisor::exit_code::NODE_FAILURE),
         "{log}"
     );
     std::fs::remove_dir_all(&dir).ok();
@@ -655,7 +655,7 @@ fn crash_run(
     PathBuf,
     (
         ServiceSet,
-        valhil_runtime::services::SampleSubscriber<Event>,
+        valhil_core::ipc::services::SampleSubscriber<Event>,
     ),
 ) {
     let t0 = Instant::now();

@@ -62,7 +62,7 @@ fn a_tic_setup_failure_is_a_start_failure_of_the_run() {
     );
     assert_eq!(
         out.status.code(),
-        Some(valhil_runtime::run::exit_code::NODE_FAILURE),
+        Some(valhil_core::supervisor::exit_code::NODE_FAILURE),
         "a start failure is a node failure: {stderr}"
     );
     // No ESC command (uavcan.equipment.esc.RPMCommand, 1031) ever reached the bus: the run's

@@ -7,8 +7,8 @@ use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use valhil_runtime::samples::{ActuatorCommand, PlantTruth};
-use valhil_runtime::services::{ServiceSet, Stream};
+use valhil_core::ipc::samples::{ActuatorCommand, PlantTruth};
+use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::valhil_bin;
 
 /// One HIL run at a time: each is a handful of real-time processes on a small machine.
@@ -173,7 +173,7 @@ fn a_second_run_on_a_bus_is_refused_with_the_owner_and_the_bus_is_free_after_kil
     let _one = serial();
     let dir = scratch("lock");
     let bus = format!("shm:exitlock{}", std::process::id());
-    let lock = valhil_runtime::buslock::lock_path(&bus).unwrap();
+    let lock = valhil_core::supervisor::buslock::lock_path(&bus).unwrap();
     let first_prefix = format!("lockA{}", std::process::id());
     let cfg_a = config(&dir, &first_prefix, "");
     let first = spawn_run(

@@ -6,8 +6,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use valhil_runtime::samples::{ActuatorCommand, Event, NodeId, event_code};
-use valhil_runtime::services::{ServiceSet, Stream};
+use valhil_core::ipc::samples::{ActuatorCommand, Event, NodeId, event_code};
+use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::valhil_bin;
 
 /// One HIL run at a time: each is a handful of real-time processes on a small machine.
@@ -27,10 +27,10 @@ fn own_bus(dir: &std::path::Path) -> String {
 }
 
 fn run_json(args: &[&str], dir: &std::path::Path) -> Value {
-    run_json_with_status(args, dir, valhil_runtime::run::exit_code::OK)
+    run_json_with_status(args, dir, valhil_core::supervisor::exit_code::OK)
 }
 
-/// Runs `valhil run` and asserts its exit status (`valhil_runtime::run::exit_code`) before
+/// Runs `valhil run` and asserts its exit status (`valhil_core::supervisor::exit_code`) before
 /// reading its summary.
 fn run_json_with_status(args: &[&str], dir: &std::path::Path, status: i32) -> Value {
     let out = Command::new(valhil_bin())
@@ -121,7 +121,7 @@ fn check_candump(doc: &Value, dir: &std::path::Path) {
         "{doc}"
     );
     // shm:<name> logs as interface <name>, cut to an interface name's 15 characters.
-    let iface = valhil_runtime::canlog::candump_iface(doc["bus"].as_str().unwrap());
+    let iface = valhil_core::supervisor::canlog::candump_iface(doc["bus"].as_str().unwrap());
     assert!(iface.len() <= 15 && doc["bus"].as_str().unwrap().contains(&iface));
     assert!(lines.iter().all(|l| l.iface == iface), "{iface}");
     // DroneCAN message type ids (bits 8..23 of a message frame's id).
@@ -158,7 +158,7 @@ fn standard_at_3_37_kg_does_not_track() {
     let doc = run_json_with_status(
         &["--airframe", "standard"],
         &dir,
-        valhil_runtime::run::exit_code::CRASH,
+        valhil_core::supervisor::exit_code::CRASH,
     );
     assert_eq!(doc["airframe"], "standard");
     assert_eq!(doc["tracks"], false, "{doc}");

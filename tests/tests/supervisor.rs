@@ -12,10 +12,12 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
+use valhil_core::ipc::samples::{
+    ActuatorCommand, Event, LoopHealth, NodeId, PlantTruth, event_code,
+};
+use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_drivers::can::{BusOptions, open_bus};
 use valhil_drivers::dronecan::{Decoder, KnownMessage, ReassemblerConfig};
-use valhil_runtime::samples::{ActuatorCommand, Event, LoopHealth, NodeId, PlantTruth, event_code};
-use valhil_runtime::services::{ServiceSet, Stream};
 use valhil_tests::valhil_bin;
 
 /// One HIL run at a time in this file: each is a handful of real-time processes.
@@ -167,7 +169,7 @@ fn wait_airborne(services: &ServiceSet, z_m: f64) {
 
 /// Waits until `n` commands of control incarnation `incarnation` have come.
 fn wait_commands(
-    commands: &mut valhil_runtime::services::SampleSubscriber<ActuatorCommand>,
+    commands: &mut valhil_core::ipc::services::SampleSubscriber<ActuatorCommand>,
     incarnation: u64,
     n: usize,
 ) {
@@ -319,7 +321,7 @@ fn killed_supervisor_takes_its_nodes_down_with_zero_rotor_commands() {
         "valhil clean: {}",
         String::from_utf8_lossy(&clean.stdout)
     );
-    let left = valhil_runtime::services::resource_files(&run.prefix);
+    let left = valhil_core::ipc::services::resource_files(&run.prefix);
     assert!(left.is_empty(), "stale files of the run: {left:?}");
     std::fs::remove_dir_all(&run.dir).ok();
 }

@@ -2,7 +2,7 @@
 //!
 //! `valhil` never links Rerun (it is also the real-time nodes' binary), so `valhil experiment
 //! --rrd` hands its arguments to `valhil-logger experiment`, which runs the very same
-//! experiments ([`valhil_runtime::cli::run_experiment`]) with an [`ExperimentRecorder`].
+//! experiments ([`valhil_lab::command::run_experiment`]) with an [`ExperimentRecorder`].
 //!
 //! Every flight lands under its own entity path, per experiment, airframe and mass
 //! ([`FlightId::entity_path`]), on one `sim_time` timeline (simulated seconds from the
@@ -30,7 +30,7 @@ use std::time::Duration;
 
 use rerun::{RecordingStream, TimeColumn};
 use serde::Serialize;
-use valhil_runtime::flight_record::{FlightId, FlightRecorder, FlightStep};
+use valhil_lab::flight_record::{FlightId, FlightRecorder, FlightStep};
 
 use crate::{LoggerError, arm_strips, keep_rows, open_sinks, quaternion_zyx};
 

@@ -43,11 +43,11 @@ use rerun::log::{ChunkBatcherConfig, LogMsg};
 use rerun::sink::{FileSink, GrpcSink, GrpcSinkConnectionState, LogSink, SinkFlushError};
 use rerun::{RecordingStream, RecordingStreamBuilder, TimeColumn};
 use serde::Serialize;
-use valhil_runtime::samples::{
+use valhil_core::ipc::samples::{
     ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId, OperatorCommand,
     PlantTruth, Sample, SetpointSample, StateEstimate, operator_code,
 };
-use valhil_runtime::services::{SampleSubscriber, ServiceError, ServiceSet, Stream};
+use valhil_core::ipc::services::{SampleSubscriber, ServiceError, ServiceSet, Stream};
 
 use crate::schema::Channels;
 
@@ -499,7 +499,7 @@ impl Logger {
         let services = ServiceSet::builder()
             .prefix(&opts.prefix)
             .node_name("valhil-logger")
-            .subscriber_buffer(valhil_runtime::services::MAX_SUBSCRIBER_BUFFER)
+            .subscriber_buffer(valhil_core::ipc::services::MAX_SUBSCRIBER_BUFFER)
             .build()?;
         let mut health = Vec::new();
         for n in HEALTH_NODES {

@@ -11,8 +11,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use valhil_core::config::Config;
 use valhil_logger::{LoggerOptions, run};
-use valhil_runtime::config::Config;
 
 /// Record a valhil run into Rerun.
 #[derive(Debug, Parser)]
@@ -73,12 +73,12 @@ fn lower_priority(nice: i32) {
 #[command(name = "valhil-logger experiment", version)]
 struct ExperimentCli {
     #[command(flatten)]
-    args: valhil_runtime::cli::ExperimentArgs,
+    args: valhil_lab::command::ExperimentArgs,
 }
 
 fn experiment(argv: Vec<std::ffi::OsString>) -> Result<()> {
     let a = ExperimentCli::parse_from(argv).args;
-    let cfg = valhil_runtime::cli::load_config(&a.common.config)?;
+    let cfg = valhil_lab::command::load_config(&a.common.config)?;
     let rec = valhil_logger::experiment::ExperimentRecorder::new(
         a.rrd.clone(),
         a.connect.as_deref(),
@@ -87,7 +87,7 @@ fn experiment(argv: Vec<std::ffi::OsString>) -> Result<()> {
         cfg.mission.altitude_m,
     )
     .context("opening the recording")?;
-    valhil_runtime::cli::run_experiment(&a, &rec)?;
+    valhil_lab::command::run_experiment(&a, &rec)?;
     let report = rec.finish().context("recording the flights")?;
     eprintln!(
         "valhil-logger: {} flights, {} steps recorded{}",
@@ -112,9 +112,9 @@ fn main() -> Result<()> {
     lower_priority(args.nice);
     let cfg = match &args.config {
         Some(p) => Config::load(p).with_context(|| format!("reading config {}", p.display()))?,
-        None => Config::from_toml_str(valhil_runtime::run::SIM_TOML, "deploy/sim.toml")?,
+        None => Config::from_toml_str(valhil_core::supervisor::SIM_TOML, "deploy/sim.toml")?,
     };
-    let prefix = valhil_runtime::check::standalone_prefix(args.prefix.as_deref(), &cfg)?;
+    let prefix = valhil_core::supervisor::check::standalone_prefix(args.prefix.as_deref(), &cfg)?;
     if args.check {
         if let Some(url) = &args.connect {
             valhil_logger::check_connect_url(url)?;
@@ -125,7 +125,7 @@ fn main() -> Result<()> {
     let rrd = args.rrd.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!(
             "{}-{}.rrd",
-            valhil_runtime::run::utc_stamp(),
+            valhil_core::supervisor::utc_stamp(),
             cfg.run.airframe.name()
         ))
     });

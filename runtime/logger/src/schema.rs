@@ -7,7 +7,7 @@
 //!
 //! ```
 //! use valhil_logger::schema::Channels;
-//! use valhil_runtime::samples::StateEstimate;
+//! use valhil_core::ipc::samples::StateEstimate;
 //!
 //! let names = StateEstimate::names("vehicle/state");
 //! let mut values = Vec::new();
@@ -17,7 +17,7 @@
 //! assert_eq!(values[z], 3.0);
 //! ```
 
-use valhil_runtime::samples::{
+use valhil_core::ipc::samples::{
     ActuatorCommand, ActuatorFeedback, LoopHealth, PlantTruth, SetpointSample, StateEstimate,
 };
 
@@ -285,7 +285,7 @@ mod tests {
         let fb = ActuatorFeedback {
             arm_m: [0.1, 0.2, 0.3, 0.4],
             esc: {
-                let mut e = [valhil_runtime::samples::EscHealth::default(); 4];
+                let mut e = [valhil_core::ipc::samples::EscHealth::default(); 4];
                 e[2].rpm = 4242.0;
                 e
             },

@@ -12,10 +12,10 @@ use std::sync::mpsc::Receiver;
 use std::time::Duration;
 
 use serde_json::Value;
-use valhil_runtime::samples::{
+use valhil_core::ipc::samples::{
     Event, EventLevel, NodeId, PlantTruth, Sample, StateEstimate, event_code,
 };
-use valhil_runtime::services::{ServiceSet, Stream};
+use valhil_core::ipc::services::{ServiceSet, Stream};
 
 /// One run at a time: each is a handful of real-time processes on a small machine.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -257,7 +257,7 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     }
     // Then a gap of 100 sequence numbers: counted as lost.
     let mut late = StateEstimate::default();
-    late.stamp(500, valhil_runtime::samples::now_ns());
+    late.stamp(500, valhil_core::ipc::samples::now_ns());
     state.publish(&late).expect("state after the gap");
 
     let report = stop(logger);

@@ -9,8 +9,8 @@ use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use valhil_runtime::samples::{PlantTruth, StateEstimate};
-use valhil_runtime::services::{ServiceSet, Stream};
+use valhil_core::ipc::samples::{PlantTruth, StateEstimate};
+use valhil_core::ipc::services::{ServiceSet, Stream};
 
 /// One logger at a time.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());

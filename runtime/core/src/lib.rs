@@ -1,0 +1,23 @@
+//! # valhil-core
+//!
+//! The real-time core of a HIL run: what the four node processes and their supervisor need,
+//! and nothing of the lab or the benchmarks (a test in `valhil-tests` checks the direction).
+//!
+//! - [`ipc`]: the fixed-size samples, the typed iceoryx2 services per run prefix, `valhil clean`.
+//! - [`rtloop`]: the fixed-rate loop on absolute deadlines, its statistics and real-time setup.
+//! - [`config`]: the TOML configuration merged over the defaults, the typed sections and the
+//!   range of every numeric key; errors name the key.
+//! - [`nodes`]: the real-time nodes of a HIL run (plant, sensors, control, actuators) and the
+//!   actuators' arming, watchdog and failsafe.
+//! - [`supervisor`]: `valhil run`: process control, the supervise loop, the summary, operator
+//!   commands, the CAN log, the bus lock and the `--check` dry run.
+//! - [`supervision`]: nodes stop with their supervisor; only its control node commands.
+//! - [`metrics`]: the tracking metrics and verdict shared with the lab.
+
+pub mod config;
+pub mod ipc;
+pub mod metrics;
+pub mod nodes;
+pub mod rtloop;
+pub mod supervision;
+pub mod supervisor;
