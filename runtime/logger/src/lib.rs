@@ -30,8 +30,13 @@
 //! Timelines: `time`, the samples' own `CLOCK_MONOTONIC` stamps as a duration since the first
 //! sample the logger saw, and `sequence`, the producer's sequence number of each sample.
 
+pub mod blueprint;
 pub mod experiment;
+pub mod geometry;
 pub mod schema;
+
+pub use blueprint::blueprint;
+pub use geometry::{arm_strips, quaternion_zyx};
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -313,159 +318,6 @@ fn time_columns<T: Sample>(samples: &[T], t0: u64) -> (TimeColumn, TimeColumn) {
             .collect::<Vec<_>>(),
     );
     (time, seq)
-}
-
-/// The rotation quaternion `[x, y, z, w]` of ZYX Euler angles (roll about x, then pitch about
-/// y, then yaw about z, applied as `R = Rz(yaw) Ry(pitch) Rx(roll)`).
-///
-/// ```
-/// let q = valhil_logger::quaternion_zyx([0.0, 0.0, std::f64::consts::FRAC_PI_2]);
-/// assert!((q[2] - 0.5f32.sqrt()).abs() < 1e-6 && (q[3] - 0.5f32.sqrt()).abs() < 1e-6);
-/// ```
-pub fn quaternion_zyx([roll, pitch, yaw]: [f64; 3]) -> [f32; 4] {
-    let (sr, cr) = (roll / 2.0).sin_cos();
-    let (sp, cp) = (pitch / 2.0).sin_cos();
-    let (sy, cy) = (yaw / 2.0).sin_cos();
-    [
-        (sr * cp * cy - cr * sp * sy) as f32,
-        (cr * sp * cy + sr * cp * sy) as f32,
-        (cr * cp * sy - sr * sp * cy) as f32,
-        (cr * cp * cy + sr * sp * sy) as f32,
-    ]
-}
-
-/// The four arms as line strips from the body origin, body frame: M1 at +x, M2 at -y, M3 at
-/// -x, M4 at +y, each `arm_m[i]` long.
-///
-/// ```
-/// let s = valhil_logger::arm_strips([0.1, 0.2, 0.3, 0.4]);
-/// assert_eq!(s[1][1], [0.0, -0.2, 0.0]);
-/// assert_eq!(s[3][1], [0.0, 0.4, 0.0]);
-/// ```
-pub fn arm_strips(arm_m: [f64; 4]) -> [[[f32; 3]; 2]; 4] {
-    let l = arm_m.map(|a| a as f32);
-    [
-        [[0.0; 3], [l[0], 0.0, 0.0]],
-        [[0.0; 3], [0.0, -l[1], 0.0]],
-        [[0.0; 3], [-l[2], 0.0, 0.0]],
-        [[0.0; 3], [0.0, l[3], 0.0]],
-    ]
-}
-
-/// The default viewer layout sent with every recording: the 3D scene and the events on the
-/// left; on the right, tabs of time series: position against setpoint, attitude, rotors, arms
-/// (commanded against measured), saturation, ESC telemetry, loop health and latency.
-///
-/// The viewer's own panels start collapsed, so the views get the whole window: the blueprint
-/// tree and the selection (each a click away, top right) and the time panel, which keeps its
-/// one-line time slider, on the `time` timeline (`sequence` is per producer). The play state is
-/// left to the viewer: a file opens at its end, whole plots and trajectory drawn (`Following`
-/// would do that too, but makes the plots scroll a window of the run along with the cursor).
-pub fn blueprint() -> rerun::blueprint::Blueprint {
-    use rerun::blueprint::components::PanelState;
-    use rerun::blueprint::{
-        Blueprint, BlueprintPanel, Horizontal, SelectionPanel, Spatial3DView, Tabs, TextLogView,
-        TimePanel, TimeSeriesView, Vertical,
-    };
-    let series = |name: &str, queries: &[&str]| {
-        TimeSeriesView::new(name)
-            .with_origin("/")
-            .with_contents(queries.iter().map(|q| format!("+ {q}")))
-    };
-    Blueprint::new(Horizontal::new([
-        Vertical::new([
-            Spatial3DView::new("vehicle").with_origin("world").into(),
-            TextLogView::new("events").with_origin("events").into(),
-        ])
-        .with_row_shares([3.0, 1.0])
-        .into(),
-        Tabs::new([
-            series(
-                "position",
-                &[
-                    "vehicle/truth/position_m/**",
-                    "vehicle/setpoint/position_m/**",
-                    "vehicle/state/position_m/**",
-                ],
-            )
-            .into(),
-            series(
-                "attitude",
-                &[
-                    "vehicle/truth/attitude_rad/**",
-                    "vehicle/state/attitude_rad/**",
-                ],
-            )
-            .into(),
-            series(
-                "rotors",
-                &[
-                    "vehicle/command/rotor_speed_rad_s/**",
-                    "vehicle/feedback/rotor_speed_rad_s/**",
-                ],
-            )
-            .into(),
-            series(
-                "arms",
-                &["vehicle/command/arm_m/**", "vehicle/feedback/arm_m/**"],
-            )
-            .into(),
-            series(
-                "saturation",
-                &[
-                    "vehicle/command/motor_saturated/**",
-                    "vehicle/command/arm_saturated/**",
-                    "vehicle/command/thrust_saturated",
-                    "vehicle/command/torque_saturated/**",
-                ],
-            )
-            .into(),
-            series(
-                "ESC telemetry",
-                &[
-                    "vehicle/feedback/esc/1/**",
-                    "vehicle/feedback/esc/2/**",
-                    "vehicle/feedback/esc/3/**",
-                    "vehicle/feedback/esc/4/**",
-                ],
-            )
-            .into(),
-            series(
-                "loops",
-                &[
-                    "health/plant/rate_hz",
-                    "health/sensors/rate_hz",
-                    "health/control/rate_hz",
-                    "health/actuators/rate_hz",
-                    "health/plant/jitter_p99_us",
-                    "health/sensors/jitter_p99_us",
-                    "health/control/jitter_p99_us",
-                    "health/actuators/jitter_p99_us",
-                    "health/plant/deadline_misses",
-                    "health/sensors/deadline_misses",
-                    "health/control/deadline_misses",
-                    "health/actuators/deadline_misses",
-                ],
-            )
-            .into(),
-            series(
-                "latency",
-                &[
-                    "vehicle/command/state_to_command_us",
-                    "vehicle/state/age_us",
-                ],
-            )
-            .into(),
-        ])
-        .into(),
-    ]))
-    .with_blueprint_panel(BlueprintPanel::from_state(PanelState::Collapsed))
-    .with_selection_panel(SelectionPanel::from_state(PanelState::Collapsed))
-    .with_time_panel(
-        TimePanel::new()
-            .with_state(PanelState::Collapsed)
-            .with_timeline("time"),
-    )
 }
 
 /// Trajectory points are kept at most this often (s of sample time).
