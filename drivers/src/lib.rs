@@ -4,11 +4,11 @@
 //! - [`can`]: CAN frames and the [`can::CanBus`] trait with its backends.
 //! - [`dronecan`]: the DroneCAN (UAVCAN v0) codec: identifiers, tail bytes, multi-frame
 //!   transfers and their CRC, reassembly, DSDL serialization and the ESC/GNSS/AHRS messages.
-//! - [`tic`]: Pololu Tic stepper controllers (arm actuators): codec, driver, emulated boards.
+//! - [`tic`]: Pololu Tic stepper controllers (arm actuators): codec, transport, driver.
 //! - [`esc`]: the controller-side DroneCAN ESC driver (speed commands, status tracking).
 //! - [`sensors`]: the controller-side AHRS/GNSS reader, with the frame conventions
 //!   ([`sensors::frames`]) and WGS-84 conversions ([`sensors::geodetic`]) both ends share.
-//! - [`emulated`]: the plant-side emulated ESC and sensor nodes.
+//! - [`emulated`]: the plant-side emulated devices: ESC and sensor nodes, Tic boards.
 //! - [`sequence`]: lost-message counting from per-sender sequence numbers.
 //! - [`bus_load`]: bus load of the periodic DroneCAN traffic; [`config`]: the configuration
 //!   error type.

@@ -11,11 +11,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread;
 use std::time::Duration;
 
+use valhil_drivers::emulated::tic::{EmulatedTic, EmulatedTicConfig, TicBus, TicPtyEmulator};
 use valhil_drivers::tic::protocol::{Command, Protocol, var};
-use valhil_drivers::tic::{
-    EmulatedTic, EmulatedTicConfig, OperationState, SharedPort, TicBus, TicDriver, TicDriverConfig,
-    TicPtyEmulator, open_serial,
-};
+use valhil_drivers::tic::{OperationState, SharedPort, TicDriver, TicDriverConfig, open_serial};
 
 const MS: u64 = 1_000_000;
 

@@ -12,7 +12,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread;
 use std::time::Instant;
 
-use valhil_drivers::tic::{EmulatedTicConfig, ErrorBits, MiscFlags, TicBus, TicPtyEmulator};
+use valhil_drivers::emulated::tic::{EmulatedTicConfig, TicBus, TicPtyEmulator};
+use valhil_drivers::tic::{ErrorBits, MiscFlags};
 
 const INSTALL: &str = "pip install ticlib==0.3.0 pyserial";
 

@@ -270,7 +270,7 @@ fn emulate_tic(devices: usize) -> Result<()> {
     let flag = stop.clone();
     ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
         .context("installing the SIGINT/SIGTERM handler")?;
-    valhil_drivers::tic::bus::run_tic_emulator(
+    valhil_drivers::emulated::tic::run_tic_emulator(
         devices,
         |path| {
             let mut out = std::io::stdout().lock();

@@ -227,7 +227,8 @@ pub struct TicStatus {
 /// ```
 /// use std::sync::{Arc, Mutex};
 /// use std::time::Duration;
-/// use valhil_drivers::tic::{TicBus, TicDriver, TicDriverConfig, EmulatedTicConfig, MemoryPort};
+/// use valhil_drivers::emulated::tic::{EmulatedTicConfig, TicBus};
+/// use valhil_drivers::tic::{MemoryPort, TicDriver, TicDriverConfig};
 /// // An emulated board answering synchronously through an in-memory port.
 /// let bus = Arc::new(Mutex::new(TicBus::with_devices(1, EmulatedTicConfig::default())));
 /// let b = bus.clone();

@@ -5,25 +5,22 @@
 //!   offsets, error bits);
 //! - [`decoder`]: streaming device-side decoder, robust to garbage and split reads;
 //! - [`transport`]: the [`BytePort`] trait (serial ports, shared ports, in-memory double);
-//! - [`driver`]: [`TicDriver`], one per board, in SI units;
-//! - [`emulator`]: [`EmulatedTic`], the board's state machine (motion, timeout, safe start);
-//! - [`bus`]: [`TicBus`] (boards sharing a line) and [`TicPtyEmulator`] serving it on a pty.
+//! - [`driver`]: [`TicDriver`], one per board, in SI units.
+//!
+//! The emulated boards (the board state machine, several boards sharing a line, the pty
+//! server) are emulated devices and live in [`crate::emulated::tic`].
 
-pub mod bus;
 pub mod decoder;
 pub mod driver;
-pub mod emulator;
 pub mod protocol;
 pub mod transport;
 
-pub use bus::{BusStats, TicBus, TicPtyEmulator, run_tic_emulator};
 pub use decoder::{DecodeEvent, Decoder, DecoderStats, FormatError, Frame};
 pub use driver::{Device, DriverStats, TicDriver, TicDriverConfig, TicError, TicStatus};
-pub use emulator::{EmulatedTic, EmulatedTicConfig, EmulatorStats};
 pub use protocol::{
     Command, ErrorBits, HomeDirection, MiscFlags, OperationState, PlanningMode, Protocol,
 };
 pub use transport::{BytePort, ExchangeOutcome, MemoryPort, SharedPort, open_serial};
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

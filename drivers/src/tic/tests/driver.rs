@@ -3,9 +3,8 @@
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use crate::tic::bus::TicBus;
+use crate::emulated::tic::{EmulatedTicConfig, TicBus};
 use crate::tic::driver::{Device, TicDriver, TicDriverConfig, TicError};
-use crate::tic::emulator::EmulatedTicConfig;
 use crate::tic::protocol::*;
 use crate::tic::transport::{MemoryPort, SharedPort};
 

@@ -1,10 +1,8 @@
 //! Unit tests of the Tic module.
 
-mod bus;
 mod codec;
 mod decoder;
 mod driver;
-mod emulator;
 
 use proptest::prelude::*;
 

@@ -16,9 +16,9 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use super::decoder::{DecodeEvent, Decoder};
-use super::emulator::{EmulatedTic, EmulatedTicConfig};
-use super::transport::BytePort;
+use super::board::{EmulatedTic, EmulatedTicConfig};
+use crate::tic::decoder::{DecodeEvent, Decoder};
+use crate::tic::transport::BytePort;
 
 /// Line-level counts of a [`TicBus`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -36,8 +36,8 @@ pub struct BusStats {
 /// Up to 128 emulated boards sharing one serial line.
 ///
 /// ```
-/// use valhil_drivers::tic::bus::TicBus;
-/// use valhil_drivers::tic::emulator::EmulatedTicConfig;
+/// use valhil_drivers::emulated::tic::TicBus;
+/// use valhil_drivers::emulated::tic::EmulatedTicConfig;
 /// use valhil_drivers::tic::protocol::{Command, Protocol, var};
 /// let mut bus = TicBus::with_devices(4, EmulatedTicConfig::default());
 /// let req = Command::get_variable(var::OPERATION_STATE).to_bytes(Protocol::Pololu(2)).unwrap();
@@ -265,7 +265,7 @@ impl TicPtyEmulator {
 /// ```no_run
 /// use std::sync::atomic::AtomicBool;
 /// let stop = AtomicBool::new(false);
-/// valhil_drivers::tic::bus::run_tic_emulator(4, |path| println!("{}", path.display()), &stop)
+/// valhil_drivers::emulated::tic::run_tic_emulator(4, |path| println!("{}", path.display()), &stop)
 ///     .expect("emulator failed");
 /// ```
 pub fn run_tic_emulator(

@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use proptest::prelude::*;
 
-use crate::tic::emulator::{EmulatedTic, EmulatedTicConfig, TICK_NS};
+use crate::emulated::tic::{EmulatedTic, EmulatedTicConfig, TICK_NS};
 use crate::tic::protocol::*;
 
 fn ms(n: u64) -> Duration {
@@ -339,7 +339,7 @@ proptest! {
 
     #[test]
     fn any_command_sequence_keeps_the_board_sane(
-        cmds in proptest::collection::vec((super::any_command(), 0u64..50_000_000), 0..40),
+        cmds in proptest::collection::vec((crate::tic::tests::any_command(), 0u64..50_000_000), 0..40),
     ) {
         let mut t = EmulatedTic::new(EmulatedTicConfig::default());
         for (c, dt) in &cmds {

@@ -2,8 +2,8 @@
 
 use std::time::Duration;
 
-use crate::tic::bus::TicBus;
-use crate::tic::emulator::EmulatedTicConfig;
+use crate::emulated::tic::EmulatedTicConfig;
+use crate::emulated::tic::TicBus;
 use crate::tic::protocol::*;
 
 fn wire(cmds: &[(Command, Protocol)]) -> Vec<u8> {

@@ -20,8 +20,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::decoder::FormatError;
-use super::protocol::{
+use crate::tic::decoder::FormatError;
+use crate::tic::protocol::{
     BlockKind, Command, ErrorBits, HomeDirection, InputState, MAX_ACCELERATION_LIMIT,
     MAX_SPEED_LIMIT, MIN_ACCELERATION, MiscFlags, OperationState, PlanningMode, setting, var,
 };
@@ -128,7 +128,7 @@ pub struct EmulatorStats {
 ///
 /// ```
 /// use std::time::Duration;
-/// use valhil_drivers::tic::emulator::{EmulatedTic, EmulatedTicConfig};
+/// use valhil_drivers::emulated::tic::{EmulatedTic, EmulatedTicConfig};
 /// use valhil_drivers::tic::protocol::{Command, OperationState};
 /// let mut tic = EmulatedTic::new(EmulatedTicConfig::default());
 /// assert_eq!(tic.operation_state(), OperationState::SoftError); // safe start
@@ -683,7 +683,7 @@ impl EmulatedTic {
             Command::SetDecayMode(d) => self.decay_mode = d,
             Command::SetAgcOption(_) => {}
             Command::BlockRead { kind, offset, len } => {
-                if len == 0 || len > super::protocol::BLOCK_READ_MAX_LEN {
+                if len == 0 || len > crate::tic::protocol::BLOCK_READ_MAX_LEN {
                     self.stats.refused_reads += 1;
                     self.errors |= ErrorBits::SERIAL_ERROR;
                     self.errors_occurred |= ErrorBits::SERIAL_FORMAT;
