@@ -7,8 +7,8 @@
 
 use std::process::ExitCode;
 
-use valhil_drivers::bus_load::esc_bus_load;
 use valhil_drivers::can::bench_codec::{DEFAULT_ITERATIONS, bench_codec};
+use valhil_drivers::dronecan::bus_load::esc_bus_load;
 use valhil_drivers::emulated::escs::EmulatedEscConfig;
 use valhil_drivers::emulated::sensors::{EmulatedSensorConfig, bus_load};
 use valhil_drivers::esc::{CommandKind, EscDriverConfig};

@@ -10,10 +10,9 @@
 //!   ([`sensors::frames`]) and WGS-84 conversions ([`sensors::geodetic`]) both ends share.
 //! - [`emulated`]: the plant-side emulated devices: ESC and sensor nodes, Tic boards.
 //! - [`sequence`]: lost-message counting from per-sender sequence numbers.
-//! - [`bus_load`]: bus load of the periodic DroneCAN traffic; [`config`]: the configuration
-//!   error type.
+//! - [`config`]: the configuration error type and validation helpers. Bus load of the
+//!   periodic DroneCAN traffic is in [`dronecan::bus_load`].
 
-pub mod bus_load;
 pub mod can;
 pub mod config;
 pub mod dronecan;

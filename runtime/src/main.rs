@@ -326,7 +326,8 @@ fn bench_can(common: &Common, rounds: usize) -> Result<()> {
         valhil_drivers::can::bench_codec::DEFAULT_ITERATIONS,
     );
     let sensors = valhil_drivers::emulated::sensors::bus_load(&Default::default());
-    let escs = valhil_drivers::bus_load::esc_bus_load(&Default::default(), &Default::default());
+    let escs =
+        valhil_drivers::dronecan::bus_load::esc_bus_load(&Default::default(), &Default::default());
     let latency = shm_one_way_latency(std::process::Command::new(exe), &cfg)
         .context("shm latency benchmark")?;
     if common.json {

@@ -16,6 +16,8 @@
 //!   counting every [`RxError`] reason; [`Decoder`] adds decoding into [`KnownMessage`].
 //! - [`bits`]: DSDL v0 bit-level serialization, [`float16`] conversions; [`messages`]: the
 //!   data types valhil uses.
+//! - [`bus_load`]: frames and bits per second of periodic traffic, from the frames this codec
+//!   produces.
 //!
 //! ```
 //! use valhil_drivers::dronecan::*;
@@ -32,6 +34,7 @@
 
 pub mod bits;
 mod bounded;
+pub mod bus_load;
 pub mod crc;
 mod decoder;
 pub mod float16;

@@ -47,9 +47,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::bus_load::{BusLoad, TrafficItem};
 use crate::can::{CanBus, CanError};
 use crate::config::{ConfigError, Schedule, key, node_id, non_negative, period_ns, positive};
+use crate::dronecan::bus_load::{BusLoad, TrafficItem};
 use crate::dronecan::{
     AhrsSolution, Covariance9, Covariance36, Fix2, FixStatus, GnssMode, GnssTimeStandard, Health,
     Mode, NodeId, NodeStatus, Priority, Publisher, Timestamp,

@@ -3,10 +3,12 @@
 //! worst-case bit stuffing, interframe space included).
 //!
 //! [`crate::emulated::sensors::bus_load`] and [`esc_bus_load`] give the traffic of the
-//! emulated sensors and of the ESC loop at their configured rates.
+//! emulated sensors and of the ESC loop at their configured rates. This module sits with the
+//! DroneCAN codec because it counts the frames that codec produces; [`esc_bus_load`] reads the
+//! ESC driver's and the emulated ESCs' configurations (their rates and node IDs) for that.
 //!
 //! ```
-//! use valhil_drivers::bus_load::esc_bus_load;
+//! use valhil_drivers::dronecan::bus_load::esc_bus_load;
 //! use valhil_drivers::emulated::escs::EmulatedEscConfig;
 //! use valhil_drivers::esc::EscDriverConfig;
 //! let load = esc_bus_load(&EscDriverConfig::default(), &EmulatedEscConfig::default());
