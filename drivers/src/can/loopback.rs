@@ -22,7 +22,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, LazyLock, Mutex, MutexGuard, Weak};
 use std::time::Duration;
 
-use crossbeam::channel::{self, Receiver, RecvTimeoutError, Sender, TryRecvError, TrySendError};
+use crossbeam::channel::{self, Receiver, Select, Sender, TryRecvError, TrySendError};
 
 use super::{BusStats, CanBus, CanError, CanFrame, TimestampedFrame, monotonic_ns};
 
@@ -153,14 +153,6 @@ impl LoopbackParticipant {
             what: "receive queue disconnected from the hub".into(),
         }
     }
-
-    fn recv_stamped(&mut self, timeout: Duration) -> Result<Option<TimestampedFrame>, CanError> {
-        match self.rx.recv_timeout(timeout) {
-            Ok(f) => Ok(Some(self.received(f))),
-            Err(RecvTimeoutError::Timeout) => Ok(None),
-            Err(RecvTimeoutError::Disconnected) => Err(self.disconnected()),
-        }
-    }
 }
 
 impl CanBus for LoopbackParticipant {
@@ -181,16 +173,22 @@ impl CanBus for LoopbackParticipant {
         Ok(())
     }
 
-    fn try_recv(&mut self) -> Result<Option<CanFrame>, CanError> {
+    fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
         match self.rx.try_recv() {
-            Ok(f) => Ok(Some(self.received(f).frame)),
+            Ok(f) => Ok(Some(self.received(f))),
             Err(TryRecvError::Empty) => Ok(None),
             Err(TryRecvError::Disconnected) => Err(self.disconnected()),
         }
     }
 
-    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError> {
-        Ok(self.recv_stamped(timeout)?.map(|f| f.frame))
+    /// Waits on the receive queue without taking a frame (a disconnected queue counts as
+    /// ready, so the next poll reports it).
+    fn wait_readable(&mut self, timeout: Duration) -> Result<(), CanError> {
+        let mut select = Select::new();
+        select.recv(&self.rx);
+        // Ready or timed out: either way the caller polls again.
+        let _ = select.ready_timeout(timeout);
+        Ok(())
     }
 
     fn stats(&self) -> BusStats {
@@ -202,13 +200,6 @@ impl CanBus for LoopbackParticipant {
 
     fn name(&self) -> &str {
         &self.hub.name
-    }
-
-    fn recv_timestamped(
-        &mut self,
-        timeout: Duration,
-    ) -> Result<Option<TimestampedFrame>, CanError> {
-        self.recv_stamped(timeout)
     }
 }
 

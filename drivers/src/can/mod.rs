@@ -36,7 +36,7 @@
 
 #![warn(missing_docs)]
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -218,10 +218,17 @@ pub fn monotonic_ns() -> u64 {
 
 /// A CAN transport: send and receive classical frames with 29-bit identifiers.
 ///
-/// `try_recv` never blocks; `recv_timeout` blocks at most `timeout`.
+/// A backend provides five methods: [`send`](CanBus::send), a non-blocking
+/// [`try_recv_timestamped`](CanBus::try_recv_timestamped) that stamps the frame the way the
+/// backend knows best (see [`TimestampedFrame`]), [`wait_readable`](CanBus::wait_readable),
+/// [`stats`](CanBus::stats) and [`name`](CanBus::name). The receive calls callers use are
+/// provided on top of those: [`try_recv`](CanBus::try_recv) never blocks;
+/// [`recv_timeout`](CanBus::recv_timeout) and [`recv_timestamped`](CanBus::recv_timestamped)
+/// block at most `timeout`, alternating `try_recv_timestamped` and `wait_readable` until a
+/// frame arrives or the deadline passes.
 ///
 /// ```
-/// use std::time::Duration;
+/// use std::time::{Duration, Instant};
 /// use valhil_drivers::can::{CanBus, CanFrame, loopback::LoopbackBus};
 ///
 /// let hub = LoopbackBus::new("doc", 16);
@@ -234,50 +241,74 @@ pub fn monotonic_ns() -> u64 {
 pub trait CanBus {
     /// Sends one frame.
     fn send(&mut self, frame: &CanFrame) -> Result<(), CanError>;
-    /// Receives one frame if one is waiting, without blocking.
-    fn try_recv(&mut self) -> Result<Option<CanFrame>, CanError>;
-    /// Receives one frame, waiting at most `timeout`; `Ok(None)` on timeout.
-    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError>;
+    /// Receives one frame with its timestamp if one is waiting, without blocking.
+    fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError>;
+    /// Blocks until a frame may be waiting or `timeout` has passed, whichever comes first.
+    ///
+    /// Returning early without a frame (a signal, a wake-up for a frame this participant
+    /// drops) is allowed: the provided receive calls poll again and wait for what is left of
+    /// their timeout.
+    fn wait_readable(&mut self, timeout: Duration) -> Result<(), CanError>;
     /// The backend's counters.
     fn stats(&self) -> BusStats;
     /// A human-readable name of the bus (`vcan0`, `shm:bench`, `loopback`).
     fn name(&self) -> &str;
+
+    /// Receives one frame if one is waiting, without blocking.
+    fn try_recv(&mut self) -> Result<Option<CanFrame>, CanError> {
+        Ok(self.try_recv_timestamped()?.map(|f| f.frame))
+    }
+
+    /// Receives one frame, waiting at most `timeout`; `Ok(None)` on timeout.
+    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError> {
+        Ok(self.recv_timestamped(timeout)?.map(|f| f.frame))
+    }
+
     /// Like [`CanBus::recv_timeout`], with the frame's timestamp (see [`TimestampedFrame`]).
     ///
-    /// The default stamps the frame when it is returned; backends that know better override it.
+    /// Polls once even with a zero `timeout`. A `timeout` too large for the clock waits
+    /// without a deadline, in slices of an hour.
     fn recv_timestamped(
         &mut self,
         timeout: Duration,
     ) -> Result<Option<TimestampedFrame>, CanError> {
-        Ok(self.recv_timeout(timeout)?.map(|frame| TimestampedFrame {
-            frame,
-            timestamp_ns: monotonic_ns(),
-        }))
+        let deadline = Instant::now().checked_add(timeout);
+        loop {
+            if let Some(f) = self.try_recv_timestamped()? {
+                return Ok(Some(f));
+            }
+            let wait = match deadline {
+                Some(deadline) => {
+                    let now = Instant::now();
+                    if now >= deadline {
+                        return Ok(None);
+                    }
+                    deadline - now
+                }
+                None => Duration::from_secs(3600),
+            };
+            self.wait_readable(wait)?;
+        }
     }
 }
 
-/// A boxed bus (as returned by [`open_bus`]) is itself a bus.
+/// A boxed bus (as returned by [`open_bus`]) is itself a bus: it forwards the methods a
+/// backend provides, and the receive calls are built on them as for any bus.
 impl<B: CanBus + ?Sized> CanBus for Box<B> {
     fn send(&mut self, frame: &CanFrame) -> Result<(), CanError> {
         (**self).send(frame)
     }
-    fn try_recv(&mut self) -> Result<Option<CanFrame>, CanError> {
-        (**self).try_recv()
+    fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
+        (**self).try_recv_timestamped()
     }
-    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError> {
-        (**self).recv_timeout(timeout)
+    fn wait_readable(&mut self, timeout: Duration) -> Result<(), CanError> {
+        (**self).wait_readable(timeout)
     }
     fn stats(&self) -> BusStats {
         (**self).stats()
     }
     fn name(&self) -> &str {
         (**self).name()
-    }
-    fn recv_timestamped(
-        &mut self,
-        timeout: Duration,
-    ) -> Result<Option<TimestampedFrame>, CanError> {
-        (**self).recv_timestamped(timeout)
     }
 }
 
@@ -295,6 +326,75 @@ mod tests {
             CanFrame::new(1, &[0; 9]),
             Err(FrameError::TooLong(9))
         ));
+    }
+
+    /// A backend with only the required methods: frames "arrive" when `wait_readable` is
+    /// called, one per call, from `arrivals`; `waits` counts those calls.
+    struct Scripted {
+        queue: std::collections::VecDeque<TimestampedFrame>,
+        arrivals: Vec<TimestampedFrame>,
+        waits: usize,
+    }
+
+    impl Scripted {
+        fn new(queued: &[u64], arrivals: &[u64]) -> Self {
+            let stamped = |ts: &u64| TimestampedFrame {
+                frame: CanFrame::new(*ts as u32, &[]).unwrap(),
+                timestamp_ns: *ts,
+            };
+            Self {
+                queue: queued.iter().map(stamped).collect(),
+                arrivals: arrivals.iter().rev().map(stamped).collect(),
+                waits: 0,
+            }
+        }
+    }
+
+    impl CanBus for Scripted {
+        fn send(&mut self, _: &CanFrame) -> Result<(), CanError> {
+            Ok(())
+        }
+        fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
+            Ok(self.queue.pop_front())
+        }
+        fn wait_readable(&mut self, _: Duration) -> Result<(), CanError> {
+            self.waits += 1;
+            self.queue.extend(self.arrivals.pop());
+            Ok(())
+        }
+        fn stats(&self) -> BusStats {
+            BusStats::default()
+        }
+        fn name(&self) -> &str {
+            "scripted"
+        }
+    }
+
+    #[test]
+    fn provided_receive_calls_keep_the_backend_stamp_and_wait_only_when_empty() {
+        let mut bus = Scripted::new(&[7], &[11]);
+        // A waiting frame is returned with the backend's stamp, without waiting.
+        let got = bus.recv_timestamped(Duration::from_secs(3600)).unwrap();
+        assert_eq!(got.map(|f| f.timestamp_ns), Some(7));
+        assert_eq!(bus.waits, 0);
+        // try_recv never waits.
+        assert_eq!(bus.try_recv().unwrap(), None);
+        assert_eq!(bus.waits, 0);
+        // recv_timeout waits, then polls again and finds the frame that arrived.
+        let got = bus.recv_timeout(Duration::from_secs(3600)).unwrap();
+        assert_eq!(got.map(|f| f.id()), Some(11));
+        assert_eq!(bus.waits, 1);
+        // Nothing more arrives: a zero timeout polls once and returns without waiting.
+        assert_eq!(bus.recv_timeout(Duration::ZERO).unwrap(), None);
+        assert_eq!(bus.waits, 1);
+    }
+
+    #[test]
+    fn provided_receive_calls_work_through_a_box() {
+        let mut bus: Box<dyn CanBus> = Box::new(Scripted::new(&[], &[5]));
+        let got = bus.recv_timestamped(Duration::from_secs(3600)).unwrap();
+        assert_eq!(got.map(|f| f.timestamp_ns), Some(5));
+        assert_eq!(bus.name(), "scripted");
     }
 
     #[test]

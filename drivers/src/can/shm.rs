@@ -74,7 +74,7 @@
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU32, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
@@ -329,34 +329,6 @@ impl ShmBus {
         }
         Ok(f)
     }
-
-    fn recv_stamped(&mut self, timeout: Duration) -> Result<Option<TimestampedFrame>, CanError> {
-        let deadline = Instant::now().checked_add(timeout);
-        loop {
-            if let Some(f) = self.pop()? {
-                return Ok(Some(f));
-            }
-            // A notification that arrives after `pop` drained the subscriber stays pending in
-            // the listener, so this wait returns at once instead of missing the frame.
-            let wait = match deadline {
-                Some(deadline) => {
-                    let now = Instant::now();
-                    if now >= deadline {
-                        return Ok(None);
-                    }
-                    deadline - now
-                }
-                None => Duration::from_secs(3600),
-            };
-            match self.listener.timed_wait(|_| {}, wait) {
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                Err(e) => {
-                    let what = format!("waiting for a wake-up on {:?}: {e}", self.service);
-                    return Err(self.error(what));
-                }
-            }
-        }
-    }
 }
 
 impl CanBus for ShmBus {
@@ -391,12 +363,21 @@ impl CanBus for ShmBus {
         Ok(())
     }
 
-    fn try_recv(&mut self) -> Result<Option<CanFrame>, CanError> {
-        Ok(self.pop()?.map(|f| f.frame))
+    fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
+        self.pop()
     }
 
-    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError> {
-        Ok(self.recv_stamped(timeout)?.map(|f| f.frame))
+    /// Blocks in the iceoryx2 listener. A notification that arrives after the last poll
+    /// drained the subscriber stays pending in the listener, so this returns at once instead
+    /// of missing the frame.
+    fn wait_readable(&mut self, timeout: Duration) -> Result<(), CanError> {
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => {
+                let what = format!("waiting for a wake-up on {:?}: {e}", self.service);
+                Err(self.error(what))
+            }
+        }
     }
 
     fn stats(&self) -> BusStats {
@@ -405,13 +386,6 @@ impl CanBus for ShmBus {
 
     fn name(&self) -> &str {
         &self.bus
-    }
-
-    fn recv_timestamped(
-        &mut self,
-        timeout: Duration,
-    ) -> Result<Option<TimestampedFrame>, CanError> {
-        self.recv_stamped(timeout)
     }
 }
 

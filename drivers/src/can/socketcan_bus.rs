@@ -28,7 +28,7 @@
 use std::ffi::CString;
 use std::io;
 use std::os::fd::AsRawFd;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use socketcan::{
     CanDataFrame, CanFilter, CanFrame as KernelFrame, CanSocket, EmbeddedFrame, ExtendedId, Id,
@@ -188,8 +188,8 @@ impl SocketCanBus {
         }
     }
 
-    /// Waits until the socket is readable or `timeout` passes; true when readable.
-    fn wait_readable(&mut self, timeout: Duration) -> Result<bool, CanError> {
+    /// Waits in `poll(2)` until the socket is readable or `timeout` passes; true when readable.
+    fn poll_readable(&mut self, timeout: Duration) -> Result<bool, CanError> {
         let mut pfd = libc::pollfd {
             fd: self.socket.as_raw_fd(),
             events: libc::POLLIN,
@@ -207,26 +207,6 @@ impl SocketCanBus {
             return Err(self.io_error("waiting for a frame", e));
         }
         Ok(rc > 0)
-    }
-
-    fn recv_stamped(&mut self, timeout: Duration) -> Result<Option<TimestampedFrame>, CanError> {
-        let deadline = Instant::now().checked_add(timeout);
-        loop {
-            if let Some(f) = self.read_nonblocking()? {
-                return Ok(Some(f));
-            }
-            let wait = match deadline {
-                Some(deadline) => {
-                    let now = Instant::now();
-                    if now >= deadline {
-                        return Ok(None);
-                    }
-                    deadline - now
-                }
-                None => Duration::from_secs(3600),
-            };
-            self.wait_readable(wait)?;
-        }
     }
 }
 
@@ -253,12 +233,13 @@ impl CanBus for SocketCanBus {
         }
     }
 
-    fn try_recv(&mut self) -> Result<Option<CanFrame>, CanError> {
-        Ok(self.read_nonblocking()?.map(|f| f.frame))
+    /// Reads the socket without blocking; the frame is stamped when it is read.
+    fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
+        self.read_nonblocking()
     }
 
-    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError> {
-        Ok(self.recv_stamped(timeout)?.map(|f| f.frame))
+    fn wait_readable(&mut self, timeout: Duration) -> Result<(), CanError> {
+        self.poll_readable(timeout).map(|_| ())
     }
 
     fn stats(&self) -> BusStats {
@@ -267,13 +248,6 @@ impl CanBus for SocketCanBus {
 
     fn name(&self) -> &str {
         &self.iface
-    }
-
-    fn recv_timestamped(
-        &mut self,
-        timeout: Duration,
-    ) -> Result<Option<TimestampedFrame>, CanError> {
-        self.recv_stamped(timeout)
     }
 }
 
