@@ -28,6 +28,14 @@ pub mod mixer;
 pub mod path;
 pub mod pid;
 
+/// Number of motors (and of VAL arms) of the quadrotor, numbered M1..M4 as in the paper; the
+/// length of every per-motor array of the mixers.
+///
+/// `valhil_plant::MOTOR_COUNT` is the plant's name for the same number (controllers and plant
+/// depend on no crate of ours, so each names it); a unit test of `valhil-drivers`, which
+/// depends on controllers and dev-depends on plant, fails if the two differ.
+pub const MOTOR_COUNT: usize = 4;
+
 /// Which airframe a controller drives (mirrors the plant's airframe).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -39,10 +47,24 @@ pub enum Airframe {
 }
 
 /// A configuration value that is out of range; `key` names it as in the config file.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+///
+/// This is the one configuration error of valhil's libraries: the controllers' gains and
+/// mission and the drivers' device configurations (`valhil_drivers::config` re-exports it)
+/// all return it from their `validate()`. It lives here because of the dependency direction:
+/// controllers and plant depend on no crate of ours and drivers sits below both (see
+/// ARCHITECTURE.md), so a type both controllers and drivers share can only live in
+/// controllers or plant; plant reports its physical parameters with its own
+/// `valhil_plant::params::ParamError`, which names them as plant parameters.
+///
+/// ```
+/// use valhil_controllers::ConfigError;
+/// let e = ConfigError::new("esc.command_rate_hz", "must be finite and > 0, got 0");
+/// assert_eq!(e.to_string(), "config key `esc.command_rate_hz`: must be finite and > 0, got 0");
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("config key `{key}`: {reason}")]
 pub struct ConfigError {
-    /// Dotted key, e.g. `control.val.roll.kp`.
+    /// Dotted key, e.g. `control.val.roll.kp` or `esc.status_node_ids[2]`.
     pub key: String,
     /// What is wrong.
     pub reason: String,
@@ -135,7 +157,7 @@ impl VehicleConstants {
 
     /// Eq 13: hover speed (rad/s).
     pub fn hover_omega_rad_s(&self) -> f64 {
-        (self.mass_kg * self.gravity_m_s2 / (4.0 * self.thrust_coeff)).sqrt()
+        (self.mass_kg * self.gravity_m_s2 / (MOTOR_COUNT as f64 * self.thrust_coeff)).sqrt()
     }
 }
 

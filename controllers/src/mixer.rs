@@ -21,6 +21,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::MOTOR_COUNT;
 use crate::VehicleConstants;
 
 /// The four system inputs: u1 (N) and u2..u4 (N m).
@@ -40,9 +41,9 @@ pub struct Saturation {
     /// Roll, pitch, yaw torque could not be delivered in full.
     pub torque: [bool; 3],
     /// Rotor i is at 0 or w_max because of the mix.
-    pub motors: [bool; 4],
+    pub motors: [bool; MOTOR_COUNT],
     /// Arm i is at L_min or L_max.
-    pub arms: [bool; 4],
+    pub arms: [bool; MOTOR_COUNT],
 }
 
 impl Saturation {
@@ -69,9 +70,9 @@ impl Saturation {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct MixerOutput {
     /// Rotor speeds w1..w4 (rad/s).
-    pub rotor_speed_rad_s: [f64; 4],
+    pub rotor_speed_rad_s: [f64; MOTOR_COUNT],
     /// Arm lengths l1..l4 (m); the fixed arm for the standard airframe.
-    pub arm_m: [f64; 4],
+    pub arm_m: [f64; MOTOR_COUNT],
     /// The wrench these commands produce by eq 12.
     pub delivered: Wrench,
     /// What saturated.
@@ -116,12 +117,12 @@ impl ValMixer {
     }
 
     /// Eq 12 for VAL: the wrench of a common speed and four arm lengths.
-    pub fn forward(&self, omega_rad_s: f64, arm_m: &[f64; 4]) -> Wrench {
+    pub fn forward(&self, omega_rad_s: f64, arm_m: &[f64; MOTOR_COUNT]) -> Wrench {
         let f = self.v.thrust_coeff * omega_rad_s * omega_rad_s;
         let dd = self.v.drag_coeff * omega_rad_s * omega_rad_s;
         let l = arm_m;
         Wrench {
-            thrust_n: 4.0 * f,
+            thrust_n: MOTOR_COUNT as f64 * f,
             torque_nm: [
                 f * (l[3] - l[1]),
                 f * (l[2] - l[0]),
@@ -134,7 +135,7 @@ impl ValMixer {
     pub fn mix(&self, w: &Wrench) -> MixerOutput {
         let v = &self.v;
         let wmax = v.omega_max_rad_s;
-        let want = (w.thrust_n.max(0.0) / (4.0 * v.thrust_coeff)).sqrt();
+        let want = (w.thrust_n.max(0.0) / (MOTOR_COUNT as f64 * v.thrust_coeff)).sqrt();
         let omega = if want.is_finite() {
             want.min(wmax)
         } else {
@@ -143,7 +144,7 @@ impl ValMixer {
         let mut sat = Saturation {
             thrust: differs(
                 w.thrust_n,
-                4.0 * v.thrust_coeff * omega * omega,
+                MOTOR_COUNT as f64 * v.thrust_coeff * omega * omega,
                 w.thrust_n.abs(),
             ),
             ..Saturation::default()
@@ -176,9 +177,10 @@ impl ValMixer {
         }
         let eps = 1e-12;
         sat.arms = arm_m.map(|l| l >= v.arm_max_m - eps || l <= v.arm_min_m + eps);
-        sat.motors = [want > wmax || (want.is_finite() && omega >= wmax && sat.thrust); 4];
+        sat.motors =
+            [want > wmax || (want.is_finite() && omega >= wmax && sat.thrust); MOTOR_COUNT];
         MixerOutput {
-            rotor_speed_rad_s: [omega; 4],
+            rotor_speed_rad_s: [omega; MOTOR_COUNT],
             arm_m,
             delivered,
             saturation: sat,
@@ -203,7 +205,7 @@ pub struct StandardMixer {
     policy: StandardPolicy,
 }
 
-fn spread(r: &[f64; 4]) -> f64 {
+fn spread(r: &[f64; MOTOR_COUNT]) -> f64 {
     let max = r.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let min = r.iter().copied().fold(f64::INFINITY, f64::min);
     max - min
@@ -221,7 +223,7 @@ impl StandardMixer {
     }
 
     /// Eq 12 for the standard airframe.
-    pub fn forward(&self, omega_rad_s: &[f64; 4]) -> Wrench {
+    pub fn forward(&self, omega_rad_s: &[f64; MOTOR_COUNT]) -> Wrench {
         let v = &self.v;
         let w2 = omega_rad_s.map(|w| w * w);
         let b = v.thrust_coeff;
@@ -254,14 +256,15 @@ impl StandardMixer {
         let rp = [-bb / 2.0, -a / 2.0, bb / 2.0, a / 2.0];
         let ry = [-c / 4.0, c / 4.0, -c / 4.0, c / 4.0];
         let mut sat = Saturation::default();
-        let w2: [f64; 4] = match self.policy {
+        let w2: [f64; MOTOR_COUNT] = match self.policy {
             StandardPolicy::Clip => {
-                let raw: [f64; 4] = std::array::from_fn(|i| t / 4.0 + rp[i] + ry[i]);
+                let raw: [f64; MOTOR_COUNT] =
+                    std::array::from_fn(|i| t / MOTOR_COUNT as f64 + rp[i] + ry[i]);
                 sat.motors = raw.map(|w2| !(0.0..=wmax2).contains(&w2));
                 raw.map(|w2| w2.clamp(0.0, wmax2))
             }
             StandardPolicy::AttitudePriority => {
-                let full: [f64; 4] = std::array::from_fn(|i| rp[i] + ry[i]);
+                let full: [f64; MOTOR_COUNT] = std::array::from_fn(|i| rp[i] + ry[i]);
                 let r = if spread(&full) <= wmax2 {
                     full
                 } else if spread(&rp) <= wmax2 {
@@ -270,7 +273,7 @@ impl StandardMixer {
                     let (mut lo, mut hi) = (0.0f64, 1.0f64);
                     for _ in 0..40 {
                         let mid = 0.5 * (lo + hi);
-                        let r: [f64; 4] = std::array::from_fn(|i| rp[i] + mid * ry[i]);
+                        let r: [f64; MOTOR_COUNT] = std::array::from_fn(|i| rp[i] + mid * ry[i]);
                         if spread(&r) <= wmax2 {
                             lo = mid
                         } else {
@@ -286,8 +289,9 @@ impl StandardMixer {
                 let rmin = r.iter().copied().fold(f64::INFINITY, f64::min);
                 let lo = -rmin;
                 let hi = wmax2 - rmax;
-                let collective = (t / 4.0).clamp(lo, hi.max(lo));
-                let out: [f64; 4] = std::array::from_fn(|i| (collective + r[i]).clamp(0.0, wmax2));
+                let collective = (t / MOTOR_COUNT as f64).clamp(lo, hi.max(lo));
+                let out: [f64; MOTOR_COUNT] =
+                    std::array::from_fn(|i| (collective + r[i]).clamp(0.0, wmax2));
                 sat.motors = out.map(|w2| (w2 <= 0.0 && t > 0.0) || w2 >= wmax2);
                 out
             }
@@ -303,11 +307,11 @@ impl StandardMixer {
             sat.torque[i] = differs(fin(w.torque_nm[i]), delivered.torque_nm[i], 1e-6);
         }
         if !sat.thrust && !sat.torque.iter().any(|&s| s) {
-            sat.motors = [false; 4];
+            sat.motors = [false; MOTOR_COUNT];
         }
         MixerOutput {
             rotor_speed_rad_s: omega,
-            arm_m: [l; 4],
+            arm_m: [l; MOTOR_COUNT],
             delivered,
             saturation: sat,
         }

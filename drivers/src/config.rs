@@ -1,34 +1,22 @@
 //! [`ConfigError`]: the error every typed configuration of this crate's devices returns from
-//! its `validate()`, naming the offending key as it is spelled in the TOML file.
+//! its `validate()`, naming the offending key as it is spelled in the TOML file, and the
+//! validation helpers those configurations share.
+//!
+//! `ConfigError` is [`valhil_controllers::ConfigError`], re-exported: one configuration error
+//! for the controllers and the drivers (drivers depend on controllers and plant, never the
+//! other way; see that type's docs for why it lives there).
+//!
+//! ```
+//! use valhil_drivers::config::ConfigError;
+//! let e = ConfigError::new("esc.command_rate_hz", "must be finite and > 0, got 0");
+//! assert_eq!(e.to_string(), "config key `esc.command_rate_hz`: must be finite and > 0, got 0");
+//! // The same type as the controllers'.
+//! let _: valhil_controllers::ConfigError = e;
+//! ```
 
 #![warn(missing_docs)]
 
-/// A configuration value that is out of its valid range; `key` names it (e.g.
-/// `esc.command_rate_hz`).
-///
-/// ```
-/// use valhil_drivers::config::ConfigError;
-/// let e = ConfigError::new("esc.command_rate_hz", "must be finite and > 0, got 0");
-/// assert_eq!(e.to_string(), "configuration key `esc.command_rate_hz`: must be finite and > 0, got 0");
-/// ```
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("configuration key `{key}`: {reason}")]
-pub struct ConfigError {
-    /// Dotted key, e.g. `esc.status_node_ids[2]`.
-    pub key: String,
-    /// What is wrong with it.
-    pub reason: String,
-}
-
-impl ConfigError {
-    /// Builds an error for `key`.
-    pub fn new(key: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self {
-            key: key.into(),
-            reason: reason.into(),
-        }
-    }
-}
+pub use valhil_controllers::ConfigError;
 
 /// `prefix.name`, or `name` when `prefix` is empty.
 pub(crate) fn key(prefix: &str, name: &str) -> String {

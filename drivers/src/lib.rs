@@ -21,3 +21,13 @@ pub mod esc;
 pub mod sensors;
 pub mod sequence;
 pub mod tic;
+
+#[cfg(test)]
+mod tests {
+    /// The drivers size their per-motor arrays with the controllers' motor count; the emulated
+    /// ESCs spin the plant's rotors, so the plant must count the same motors.
+    #[test]
+    fn plant_and_controllers_count_the_same_motors() {
+        assert_eq!(valhil_plant::MOTOR_COUNT, valhil_controllers::MOTOR_COUNT);
+    }
+}

@@ -1,5 +1,6 @@
 //! Rotor and stepper (arm slide) models.
 
+use crate::MOTOR_COUNT;
 use crate::params::{RotorParams, StepperParams};
 
 /// Four rotors: the commanded speed at once (the paper), or a first-order lag. Speeds are
@@ -15,7 +16,7 @@ use crate::params::{RotorParams, StepperParams};
 pub struct RotorModel {
     params: RotorParams,
     omega_max_rad_s: f64,
-    speeds_rad_s: [f64; 4],
+    speeds_rad_s: [f64; MOTOR_COUNT],
     cached_dt_s: f64,
     cached_alpha: f64,
 }
@@ -26,14 +27,14 @@ impl RotorModel {
         Self {
             params,
             omega_max_rad_s,
-            speeds_rad_s: [0.0; 4],
+            speeds_rad_s: [0.0; MOTOR_COUNT],
             cached_dt_s: f64::NAN,
             cached_alpha: 1.0,
         }
     }
 
     /// Sets the speeds directly (e.g. to start a run in hover), clamped.
-    pub fn set_speeds(&mut self, speeds_rad_s: [f64; 4]) {
+    pub fn set_speeds(&mut self, speeds_rad_s: [f64; MOTOR_COUNT]) {
         self.speeds_rad_s = speeds_rad_s.map(|w| self.clamp(w));
     }
 
@@ -46,7 +47,7 @@ impl RotorModel {
     }
 
     /// Advances by `dt_s` towards the commanded speeds (exact discretisation of the lag).
-    pub fn step(&mut self, command_rad_s: &[f64; 4], dt_s: f64) {
+    pub fn step(&mut self, command_rad_s: &[f64; MOTOR_COUNT], dt_s: f64) {
         if self.params.time_constant_s <= 0.0 {
             self.speeds_rad_s = command_rad_s.map(|w| self.clamp(w));
             return;
@@ -66,7 +67,7 @@ impl RotorModel {
     }
 
     /// Current rotor speeds (rad/s).
-    pub fn speeds_rad_s(&self) -> [f64; 4] {
+    pub fn speeds_rad_s(&self) -> [f64; MOTOR_COUNT] {
         self.speeds_rad_s
     }
 }
@@ -94,7 +95,7 @@ pub struct StepperModel {
     params: StepperParams,
     l_min_m: f64,
     l_max_m: f64,
-    arms: [ArmSlide; 4],
+    arms: [ArmSlide; MOTOR_COUNT],
 }
 
 impl StepperModel {
@@ -108,12 +109,12 @@ impl StepperModel {
             arms: [ArmSlide {
                 length_m: l,
                 speed_m_s: 0.0,
-            }; 4],
+            }; MOTOR_COUNT],
         }
     }
 
     /// Advances every arm by `dt_s` toward its (clamped) command.
-    pub fn step(&mut self, command_m: &[f64; 4], dt_s: f64) {
+    pub fn step(&mut self, command_m: &[f64; MOTOR_COUNT], dt_s: f64) {
         let vmax = self.params.max_speed_m_s;
         let amax = self.params.max_accel_m_s2;
         for (arm, cmd) in self.arms.iter_mut().zip(command_m) {
@@ -155,12 +156,12 @@ impl StepperModel {
     }
 
     /// Current arm lengths (m).
-    pub fn lengths_m(&self) -> [f64; 4] {
+    pub fn lengths_m(&self) -> [f64; MOTOR_COUNT] {
         self.arms.map(|a| a.length_m)
     }
 
     /// Current slide states.
-    pub fn arms(&self) -> &[ArmSlide; 4] {
+    pub fn arms(&self) -> &[ArmSlide; MOTOR_COUNT] {
         &self.arms
     }
 

@@ -14,6 +14,7 @@
 
 use nalgebra::{SVector, Vector3};
 
+use crate::MOTOR_COUNT;
 use crate::params::{Airframe, PlantParams};
 
 /// Position, velocity, attitude and attitude rates of the vehicle.
@@ -104,7 +105,7 @@ impl BodyConstants {
     pub fn with_arm_inertia(
         mut self,
         params: &PlantParams,
-        arms_m: &[f64; 4],
+        arms_m: &[f64; MOTOR_COUNT],
         nominal_m: f64,
     ) -> Self {
         let m = params.motor_mass_kg;
@@ -136,8 +137,8 @@ impl BodyConstants {
 pub fn inputs(
     params: &PlantParams,
     airframe: Airframe,
-    omega_rad_s: &[f64; 4],
-    arms_m: &[f64; 4],
+    omega_rad_s: &[f64; MOTOR_COUNT],
+    arms_m: &[f64; MOTOR_COUNT],
 ) -> Inputs {
     let b = params.thrust_coeff;
     let d = params.drag_coeff;

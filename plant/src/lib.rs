@@ -22,6 +22,14 @@ pub mod params;
 pub mod sensors;
 pub mod vehicle;
 
+/// Number of motors (and of VAL arms) of the quadrotor, numbered M1..M4 as in the paper; the
+/// length of every per-motor array of the plant.
+///
+/// `valhil_controllers::MOTOR_COUNT` is the controllers' name for the same number (plant and
+/// controllers depend on no crate of ours, so each names it); a unit test of
+/// `valhil-drivers`, which sees both, fails if the two differ.
+pub const MOTOR_COUNT: usize = 4;
+
 pub use vehicle::{ActuatorDemand, Contact, Plant, PlantBuilder, Touchdown};
 
 /// The types most users need.

@@ -4,6 +4,7 @@
 //! Every struct deserializes from TOML with `deny_unknown_fields`, and every missing key takes
 //! the paper's value, so a config file only lists what it changes.
 
+use crate::MOTOR_COUNT;
 use serde::{Deserialize, Serialize};
 
 /// Which airframe the input equations (eq 12) describe.
@@ -350,7 +351,7 @@ impl PlantParams {
     /// assert!((w - 385.0).abs() < 1.0); // Table II
     /// ```
     pub fn hover_omega_rad_s(&self) -> f64 {
-        (self.mass_kg * self.gravity_m_s2 / (4.0 * self.thrust_coeff)).sqrt()
+        (self.mass_kg * self.gravity_m_s2 / (MOTOR_COUNT as f64 * self.thrust_coeff)).sqrt()
     }
 
     /// Checks every parameter; the error names the key (under `prefix`, e.g. `plant`).
@@ -394,7 +395,9 @@ impl PlantParams {
         positive(&k("ground.crash_speed_m_s"), self.ground.crash_speed_m_s)?;
         positive(&k("ground.crash_tilt_rad"), self.ground.crash_tilt_rad)?;
         non_negative(&k("motor_mass_kg"), self.motor_mass_kg)?;
-        if (self.com_shift || self.arm_inertia) && 4.0 * self.motor_mass_kg >= self.mass_kg {
+        if (self.com_shift || self.arm_inertia)
+            && MOTOR_COUNT as f64 * self.motor_mass_kg >= self.mass_kg
+        {
             return Err(ParamError::new(
                 k("motor_mass_kg"),
                 "four motors must weigh less than the whole vehicle",

@@ -3,6 +3,7 @@
 
 use nalgebra::Vector3;
 
+use crate::MOTOR_COUNT;
 use crate::actuators::{RotorModel, StepperModel};
 use crate::dynamics::{self, BodyConstants, Inputs, RigidBodyState};
 use crate::params::{Airframe, ParamError, PlantParams};
@@ -13,9 +14,9 @@ use crate::sensors::{SensorModel, SensorReading};
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ActuatorDemand {
     /// Rotor speed commands w1..w4 (rad/s).
-    pub rotor_speed_rad_s: [f64; 4],
+    pub rotor_speed_rad_s: [f64; MOTOR_COUNT],
     /// Arm length commands l1..l4 (m).
-    pub arm_m: [f64; 4],
+    pub arm_m: [f64; MOTOR_COUNT],
 }
 
 /// The ground contact state.
@@ -113,7 +114,7 @@ impl PlantBuilder {
         let p = self.params;
         let mut rotors = RotorModel::new(p.rotor, p.omega_max_rad_s);
         if self.hover_rotors {
-            rotors.set_speeds([p.hover_omega_rad_s(); 4]);
+            rotors.set_speeds([p.hover_omega_rad_s(); MOTOR_COUNT]);
         }
         let steppers = StepperModel::new(
             p.stepper,
@@ -268,15 +269,15 @@ impl Plant {
     }
 
     /// Actual rotor speeds (rad/s).
-    pub fn rotor_speeds_rad_s(&self) -> [f64; 4] {
+    pub fn rotor_speeds_rad_s(&self) -> [f64; MOTOR_COUNT] {
         self.rotors.speeds_rad_s()
     }
 
     /// Actual arm lengths (m); the fixed arm for the standard airframe.
-    pub fn arm_lengths_m(&self) -> [f64; 4] {
+    pub fn arm_lengths_m(&self) -> [f64; MOTOR_COUNT] {
         match self.airframe {
             Airframe::Val => self.steppers.lengths_m(),
-            Airframe::Standard => [self.params.standard_arm_m; 4],
+            Airframe::Standard => [self.params.standard_arm_m; MOTOR_COUNT],
         }
     }
 

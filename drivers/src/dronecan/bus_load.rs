@@ -27,6 +27,7 @@ use crate::dronecan::{
 };
 use crate::emulated::escs::EmulatedEscConfig;
 use crate::esc::{CommandKind, EscDriverConfig};
+use valhil_controllers::MOTOR_COUNT;
 
 /// Bit rate the percentages refer to: 1 Mbit/s.
 pub const ONE_MBIT_PER_S: f64 = 1_000_000.0;
@@ -178,7 +179,7 @@ pub fn esc_bus_load(driver: &EscDriverConfig, escs: &EmulatedEscConfig) -> BusLo
         1.0,
         &NodeStatus::default(),
     ));
-    for m in 0..4 {
+    for m in 0..MOTOR_COUNT {
         load.push(TrafficItem::of(
             &format!("esc.Status (M{})", m + 1),
             escs.node_of_motor(m),

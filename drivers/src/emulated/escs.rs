@@ -38,6 +38,7 @@ use crate::dronecan::{
     Publisher, ReassemblerConfig, RxStats,
 };
 use crate::esc::{rad_s_to_rpm, raw_to_rad_s, rpm_to_rad_s};
+use valhil_controllers::MOTOR_COUNT;
 
 /// Priority of `esc.Status`.
 pub const STATUS_PRIORITY: Priority = Priority::MEDIUM;
@@ -68,7 +69,7 @@ pub struct EmulatedEscConfig {
     /// default 1.
     pub node_id: u8,
     /// ESC index of each motor (position in the command array); default `[0, 1, 2, 3]`.
-    pub motor_esc_index: [u8; 4],
+    pub motor_esc_index: [u8; MOTOR_COUNT],
     /// Without a command for this long an ESC commands zero (ms); default 100.
     pub command_timeout_ms: f64,
     /// `esc.Status` rate per ESC (Hz); default 50.
@@ -227,7 +228,7 @@ struct Esc {
 pub struct EmulatedEscs {
     config: EmulatedEscConfig,
     command_timeout_ns: u64,
-    escs: [Esc; 4],
+    escs: [Esc; MOTOR_COUNT],
     publishers: Vec<Publisher>,
     node_schedules: Vec<Schedule>,
     decoder: Decoder,
@@ -255,7 +256,7 @@ impl EmulatedEscs {
         };
         Ok(Self {
             command_timeout_ns: ms_to_ns(config.command_timeout_ms),
-            escs: [esc; 4],
+            escs: [esc; MOTOR_COUNT],
             node_schedules: vec![
                 Schedule::new(crate::esc::NODE_STATUS_PERIOD_NS);
                 publishers.len()
@@ -303,7 +304,7 @@ impl EmulatedEscs {
             return false;
         };
         let max = self.config.raw_max_speed_rad_s;
-        let speeds: [Option<f64>; 4] = match &received.message {
+        let speeds: [Option<f64>; MOTOR_COUNT] = match &received.message {
             KnownMessage::RpmCommand(c) => {
                 self.counters.rpm_commands += 1;
                 self.config
@@ -330,7 +331,7 @@ impl EmulatedEscs {
 
     /// The commanded rotor speeds at `now_ns` (rad/s, motor order), zero for an ESC whose
     /// last command is older than the command timeout (or that never had one).
-    pub fn commanded_rad_s(&self, now_ns: u64) -> [f64; 4] {
+    pub fn commanded_rad_s(&self, now_ns: u64) -> [f64; MOTOR_COUNT] {
         std::array::from_fn(|m| {
             let e = &self.escs[m];
             match e.last_command_ns {
@@ -342,7 +343,7 @@ impl EmulatedEscs {
 
     /// Whether each ESC is in command timeout at `now_ns` (it had commands, then none within
     /// the timeout).
-    pub fn in_command_timeout(&self, now_ns: u64) -> [bool; 4] {
+    pub fn in_command_timeout(&self, now_ns: u64) -> [bool; MOTOR_COUNT] {
         std::array::from_fn(|m| match self.escs[m].last_command_ns {
             Some(t) => now_ns.saturating_sub(t) > self.command_timeout_ns,
             None => false,
@@ -351,7 +352,7 @@ impl EmulatedEscs {
 
     /// Sets the rotor speeds the plant measured (rad/s, motor order); `esc.Status` reports
     /// them. Non-finite values are reported as 0.
-    pub fn set_measured_rad_s(&mut self, speeds_rad_s: [f64; 4]) {
+    pub fn set_measured_rad_s(&mut self, speeds_rad_s: [f64; MOTOR_COUNT]) {
         for (e, w) in self.escs.iter_mut().zip(speeds_rad_s) {
             e.measured_rad_s = if w.is_finite() { w } else { 0.0 };
         }
@@ -410,7 +411,7 @@ impl EmulatedEscs {
             }
         }
         let mut status_sent = 0;
-        for m in 0..4 {
+        for m in 0..MOTOR_COUNT {
             if !self.escs[m].status_schedule.due(now_ns, 0) {
                 continue;
             }

@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{ConfigError, key, node_id, positive};
 use crate::dronecan::MAX_ESCS;
+use valhil_controllers::MOTOR_COUNT;
 
 /// Which DroneCAN command the driver sends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -43,7 +44,7 @@ pub struct EscDriverConfig {
     pub command_rate_hz: f64,
     /// ESC index (position in the command array, `esc.Status.esc_index`) of each motor;
     /// distinct, below 20. Default `[0, 1, 2, 3]`.
-    pub motor_esc_index: [u8; 4],
+    pub motor_esc_index: [u8; MOTOR_COUNT],
     /// Node ID that publishes each motor's `esc.Status`: four IDs (one node per ESC, default
     /// `[1, 2, 3, 4]`) or a single ID (a 4-in-1 board reporting all four).
     pub status_node_ids: Vec<u8>,

@@ -56,6 +56,7 @@ use crate::dronecan::{
     Decoder, ErrorReason, Frames, Health, KnownMessage, MAX_ESCS, Mode, NodeId, NodeStatus,
     Priority, Publisher, RawCommand, ReassemblerConfig, RpmCommand, RxStats,
 };
+use valhil_controllers::MOTOR_COUNT;
 
 /// Priority of ESC commands.
 pub const COMMAND_PRIORITY: Priority = Priority::HIGH;
@@ -205,7 +206,7 @@ pub struct SentCommand {
     /// Its type.
     pub kind: CommandKind,
     /// The setpoint of each motor (RPM or raw units), motor order.
-    pub motor_values: [i32; 4],
+    pub motor_values: [i32; MOTOR_COUNT],
     /// When it was sent (`now_ns`).
     pub sent_ns: u64,
 }
@@ -249,12 +250,12 @@ pub struct EscDriver<B: CanBus> {
     decoder: Decoder,
     command_schedule: Schedule,
     command_early_ns: u64,
-    pending: Option<[f64; 4]>,
+    pending: Option<[f64; MOTOR_COUNT]>,
     last_command: Option<SentCommand>,
     node_status_schedule: Schedule,
     started_ns: Option<u64>,
-    escs: [Option<EscTelemetry>; 4],
-    nodes: [Option<NodeInfo>; 4],
+    escs: [Option<EscTelemetry>; MOTOR_COUNT],
+    nodes: [Option<NodeInfo>; MOTOR_COUNT],
     counters: EscDriverCounters,
 }
 
@@ -287,8 +288,8 @@ impl<B: CanBus> EscDriver<B> {
             last_command: None,
             node_status_schedule: Schedule::new(NODE_STATUS_PERIOD_NS),
             started_ns: None,
-            escs: [None; 4],
-            nodes: [None; 4],
+            escs: [None; MOTOR_COUNT],
+            nodes: [None; MOTOR_COUNT],
             counters: EscDriverCounters::default(),
             config,
         })
@@ -317,7 +318,11 @@ impl<B: CanBus> EscDriver<B> {
     /// Sets the rotor speeds (rad/s, motor order M1..M4) and sends them if a command slot is
     /// due; otherwise they stay pending for the next [`tick`](Self::tick). Returns whether a
     /// command went out. A non-finite speed is refused and nothing changes.
-    pub fn set_speeds(&mut self, speeds_rad_s: [f64; 4], now_ns: u64) -> Result<bool, EscError> {
+    pub fn set_speeds(
+        &mut self,
+        speeds_rad_s: [f64; MOTOR_COUNT],
+        now_ns: u64,
+    ) -> Result<bool, EscError> {
         if let Some((motor, &value)) = speeds_rad_s
             .iter()
             .enumerate()
@@ -343,7 +348,7 @@ impl<B: CanBus> EscDriver<B> {
         self.pending = None;
         self.command_schedule.reset();
         self.command_schedule.due(now_ns, 0);
-        self.send_command([0.0; 4], now_ns)
+        self.send_command([0.0; MOTOR_COUNT], now_ns)
     }
 
     /// Reads every frame waiting on the bus (at most [`MAX_FRAMES_PER_TICK`]), sends the
@@ -446,7 +451,7 @@ impl<B: CanBus> EscDriver<B> {
     }
 
     /// The last status of every motor.
-    pub fn esc_statuses(&self) -> [Option<EscTelemetry>; 4] {
+    pub fn esc_statuses(&self) -> [Option<EscTelemetry>; MOTOR_COUNT] {
         self.escs
     }
 
@@ -458,7 +463,7 @@ impl<B: CanBus> EscDriver<B> {
     /// Link state of every motor's ESC at `now_ns`: lost when the last status is older than
     /// the status timeout; degraded when its node's fresh `NodeStatus` (within the DroneCAN
     /// offline timeout of 3 s) reports a health other than OK.
-    pub fn esc_health(&self, now_ns: u64) -> [EscHealth; 4] {
+    pub fn esc_health(&self, now_ns: u64) -> [EscHealth; MOTOR_COUNT] {
         std::array::from_fn(|m| {
             let Some(t) = self.escs[m] else {
                 return EscHealth::NoStatus;
@@ -491,7 +496,7 @@ impl<B: CanBus> EscDriver<B> {
     }
 
     /// The setpoint waiting for its slot, if any.
-    pub fn pending_speeds_rad_s(&self) -> Option<[f64; 4]> {
+    pub fn pending_speeds_rad_s(&self) -> Option<[f64; MOTOR_COUNT]> {
         self.pending
     }
 
@@ -524,9 +529,13 @@ impl<B: CanBus> EscDriver<B> {
         Ok(true)
     }
 
-    fn send_command(&mut self, speeds_rad_s: [f64; 4], now_ns: u64) -> Result<(), EscError> {
+    fn send_command(
+        &mut self,
+        speeds_rad_s: [f64; MOTOR_COUNT],
+        now_ns: u64,
+    ) -> Result<(), EscError> {
         let len = self.config.command_len();
-        let mut motor_values = [0i32; 4];
+        let mut motor_values = [0i32; MOTOR_COUNT];
         let frames = match self.config.command {
             CommandKind::Rpm => {
                 let mut rpm = [0i32; MAX_ESCS];
