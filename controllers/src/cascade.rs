@@ -222,7 +222,7 @@ pub fn wrap_angle(a: f64) -> f64 {
 /// ```
 /// use nalgebra::Vector3;
 /// use valhil_controllers::prelude::*;
-/// let v = VehicleConstants::default();
+/// # let v = VehicleConstants { mass_kg: 2.0, gravity_m_s2: 9.81, thrust_coeff: 3.31e-5, drag_coeff: 7.5e-6, omega_max_rad_s: 500.0, arm_min_m: 0.20, arm_max_m: 0.30, arm_nominal_m: 0.25, standard_arm_m: 0.25 };
 /// let mut fc = FlightController::new(Airframe::Val, v, &ControlConfig::default()).unwrap();
 /// let s = StateEstimate { position_m: Vector3::new(0.0, 0.0, 10.0), ..Default::default() };
 /// let sp = Setpoint { position_m: Vector3::new(0.0, 0.0, 10.0), ..Default::default() };
@@ -385,7 +385,7 @@ mod tests {
     fn eq25_sign_drives_toward_the_setpoint() {
         // Setpoint ahead in +x and +y: pitch must be positive (x'' = g theta) and roll
         // negative (y'' = -g phi) at zero yaw; at yaw 90 deg the roles swap.
-        let v = VehicleConstants::default();
+        let v = crate::paper_vehicle();
         let mut fc = FlightController::new(Airframe::Val, v, &ControlConfig::default()).unwrap();
         let s = StateEstimate {
             position_m: Vector3::new(0.0, 0.0, 10.0),
@@ -419,7 +419,7 @@ mod tests {
 
     #[test]
     fn tilt_is_saturated_by_eq27() {
-        let v = VehicleConstants::default();
+        let v = crate::paper_vehicle();
         let cfg = ControlConfig::default();
         let mut fc = FlightController::new(Airframe::Standard, v, &cfg).unwrap();
         let s = StateEstimate::default();
@@ -434,7 +434,7 @@ mod tests {
 
     #[test]
     fn tilt_compensation_raises_thrust() {
-        let v = VehicleConstants::default();
+        let v = crate::paper_vehicle();
         let mut fc = FlightController::new(Airframe::Val, v, &ControlConfig::default()).unwrap();
         let level = StateEstimate {
             position_m: Vector3::new(0.0, 0.0, 10.0),
@@ -470,8 +470,8 @@ mod tests {
     fn invalid_config_names_the_key() {
         let mut cfg = ControlConfig::default();
         cfg.standard.yaw.kd = f64::NAN;
-        let e = FlightController::new(Airframe::Standard, VehicleConstants::default(), &cfg)
-            .unwrap_err();
+        let e =
+            FlightController::new(Airframe::Standard, crate::paper_vehicle(), &cfg).unwrap_err();
         assert_eq!(e.key, "control.standard.yaw.kd");
     }
 }

@@ -12,7 +12,13 @@
 //! ```
 //! use nalgebra::Vector3;
 //! use valhil_controllers::prelude::*;
-//! let mut fc = FlightController::new(Airframe::Standard, VehicleConstants::default(), &ControlConfig::default())?;
+//! // The runtime builds these from the plant parameters; here, the paper's 2 kg vehicle.
+//! let vehicle = VehicleConstants {
+//!     mass_kg: 2.0, gravity_m_s2: 9.81, thrust_coeff: 3.31e-5, drag_coeff: 7.5e-6,
+//!     omega_max_rad_s: 500.0, arm_min_m: 0.20, arm_max_m: 0.30, arm_nominal_m: 0.25,
+//!     standard_arm_m: 0.25,
+//! };
+//! let mut fc = FlightController::new(Airframe::Standard, vehicle, &ControlConfig::default())?;
 //! let state = StateEstimate::default(); // on the ground
 //! let sp = Setpoint { position_m: Vector3::new(0.0, 0.0, 1.0), ..Default::default() };
 //! let out = fc.update(&state, &sp, 0.001);
@@ -80,10 +86,27 @@ impl ConfigError {
     }
 }
 
-/// What the controllers assume about the vehicle: its mass and the actuator constants. The
-/// runtime fills this from the plant parameters (or, on hardware, from the config).
+/// What the controllers assume about the vehicle: its mass and the actuator constants.
+///
+/// The controllers take these as input and hold no values of their own: the one source of the
+/// vehicle's numbers is the plant parameters (`valhil_plant::params::PlantParams`, the paper's
+/// values by default, overridden by the config's `[plant]` table, which is also what a
+/// hardware config sets). The runtime turns them into `VehicleConstants` in one function
+/// (`vehicle_constants` in the runtime's config module, a crate that sees both controllers and
+/// plant). There is deliberately no `Default`, so no stale copy of the plant's numbers can be
+/// used by accident.
+///
+/// ```
+/// use valhil_controllers::VehicleConstants;
+/// let v = VehicleConstants {
+///     mass_kg: 2.0, gravity_m_s2: 9.81, thrust_coeff: 3.31e-5, drag_coeff: 7.5e-6,
+///     omega_max_rad_s: 500.0, arm_min_m: 0.20, arm_max_m: 0.30, arm_nominal_m: 0.25,
+///     standard_arm_m: 0.25,
+/// };
+/// assert!((v.hover_omega_rad_s() - 384.95).abs() < 0.01); // eq 13, Table II
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct VehicleConstants {
     /// Total mass (kg).
     pub mass_kg: f64,
@@ -103,22 +126,6 @@ pub struct VehicleConstants {
     pub arm_nominal_m: f64,
     /// Fixed arm of the standard airframe (m).
     pub standard_arm_m: f64,
-}
-
-impl Default for VehicleConstants {
-    fn default() -> Self {
-        Self {
-            mass_kg: 2.0,
-            gravity_m_s2: 9.81,
-            thrust_coeff: 3.31e-5,
-            drag_coeff: 7.5e-6,
-            omega_max_rad_s: 500.0,
-            arm_min_m: 0.20,
-            arm_max_m: 0.30,
-            arm_nominal_m: 0.25,
-            standard_arm_m: 0.25,
-        }
-    }
 }
 
 impl VehicleConstants {
@@ -173,4 +180,20 @@ pub mod prelude {
     pub use crate::path::{PathFollower, Reference};
     pub use crate::pid::{AntiWindup, DerivativeMode, Pid, PidConfig};
     pub use crate::{Airframe, ConfigError, VehicleConstants};
+}
+
+/// Test data: the paper's 2 kg vehicle (section V), for the unit tests of this crate only.
+#[cfg(test)]
+pub(crate) fn paper_vehicle() -> VehicleConstants {
+    VehicleConstants {
+        mass_kg: 2.0,
+        gravity_m_s2: 9.81,
+        thrust_coeff: 3.31e-5,
+        drag_coeff: 7.5e-6,
+        omega_max_rad_s: 500.0,
+        arm_min_m: 0.20,
+        arm_max_m: 0.30,
+        arm_nominal_m: 0.25,
+        standard_arm_m: 0.25,
+    }
 }

@@ -100,7 +100,7 @@ fn differs(requested: f64, delivered: f64, scale: f64) -> bool {
 ///
 /// ```
 /// use valhil_controllers::{mixer::{ValMixer, Wrench}, VehicleConstants};
-/// let v = VehicleConstants::default();
+/// # let v = VehicleConstants { mass_kg: 2.0, gravity_m_s2: 9.81, thrust_coeff: 3.31e-5, drag_coeff: 7.5e-6, omega_max_rad_s: 500.0, arm_min_m: 0.20, arm_max_m: 0.30, arm_nominal_m: 0.25, standard_arm_m: 0.25 };
 /// let m = ValMixer::new(v);
 /// let out = m.mix(&Wrench { thrust_n: v.mass_kg * v.gravity_m_s2, torque_nm: [0.0; 3] });
 /// assert_eq!(out.arm_m, [0.25; 4]); // zero torque: four equal arms at nominal
@@ -192,7 +192,7 @@ impl ValMixer {
 ///
 /// ```
 /// use valhil_controllers::{mixer::{StandardMixer, StandardPolicy, Wrench}, VehicleConstants};
-/// let v = VehicleConstants::default();
+/// # let v = VehicleConstants { mass_kg: 2.0, gravity_m_s2: 9.81, thrust_coeff: 3.31e-5, drag_coeff: 7.5e-6, omega_max_rad_s: 500.0, arm_min_m: 0.20, arm_max_m: 0.30, arm_nominal_m: 0.25, standard_arm_m: 0.25 };
 /// let m = StandardMixer::new(v, StandardPolicy::Clip);
 /// let req = Wrench { thrust_n: 19.62, torque_nm: [0.1, -0.05, 0.02] };
 /// let out = m.mix(&req);
@@ -343,7 +343,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn v() -> VehicleConstants {
-        VehicleConstants::default()
+        crate::paper_vehicle()
     }
 
     fn close(a: &Wrench, b: &Wrench, tol: f64) -> bool {
