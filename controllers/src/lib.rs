@@ -12,7 +12,13 @@
 //! ```
 //! use nalgebra::Vector3;
 //! use valhil_controllers::prelude::*;
-//! let mut fc = FlightController::new(Airframe::Standard, VehicleConstants::default(), &ControlConfig::default())?;
+//! // The runtime builds these from the plant parameters; here, the paper's 2 kg vehicle.
+//! let vehicle = VehicleConstants {
+//!     mass_kg: 2.0, gravity_m_s2: 9.81, thrust_coeff: 3.31e-5, drag_coeff: 7.5e-6,
+//!     omega_max_rad_s: 500.0, arm_min_m: 0.20, arm_max_m: 0.30, arm_nominal_m: 0.25,
+//!     standard_arm_m: 0.25,
+//! };
+//! let mut fc = FlightController::new(Airframe::Standard, vehicle, &ControlConfig::default())?;
 //! let state = StateEstimate::default(); // on the ground
 //! let sp = Setpoint { position_m: Vector3::new(0.0, 0.0, 1.0), ..Default::default() };
 //! let out = fc.update(&state, &sp, 0.001);
@@ -28,6 +34,14 @@ pub mod mixer;
 pub mod path;
 pub mod pid;
 
+/// Number of motors (and of VAL arms) of the quadrotor, numbered M1..M4 as in the paper; the
+/// length of every per-motor array of the mixers.
+///
+/// `valhil_plant::MOTOR_COUNT` is the plant's name for the same number (controllers and plant
+/// depend on no crate of ours, so each names it); a unit test of `valhil-drivers`, which
+/// depends on controllers and dev-depends on plant, fails if the two differ.
+pub const MOTOR_COUNT: usize = 4;
+
 /// Which airframe a controller drives (mirrors the plant's airframe).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -39,10 +53,24 @@ pub enum Airframe {
 }
 
 /// A configuration value that is out of range; `key` names it as in the config file.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+///
+/// This is the one configuration error of valhil's libraries: the controllers' gains and
+/// mission and the drivers' device configurations (`valhil_drivers::config` re-exports it)
+/// all return it from their `validate()`. It lives here because of the dependency direction:
+/// controllers and plant depend on no crate of ours and drivers sits below both (see
+/// ARCHITECTURE.md), so a type both controllers and drivers share can only live in
+/// controllers or plant; plant reports its physical parameters with its own
+/// `valhil_plant::params::ParamError`, which names them as plant parameters.
+///
+/// ```
+/// use valhil_controllers::ConfigError;
+/// let e = ConfigError::new("esc.command_rate_hz", "must be finite and > 0, got 0");
+/// assert_eq!(e.to_string(), "config key `esc.command_rate_hz`: must be finite and > 0, got 0");
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("config key `{key}`: {reason}")]
 pub struct ConfigError {
-    /// Dotted key, e.g. `control.val.roll.kp`.
+    /// Dotted key, e.g. `control.val.roll.kp` or `esc.status_node_ids[2]`.
     pub key: String,
     /// What is wrong.
     pub reason: String,
@@ -58,10 +86,27 @@ impl ConfigError {
     }
 }
 
-/// What the controllers assume about the vehicle: its mass and the actuator constants. The
-/// runtime fills this from the plant parameters (or, on hardware, from the config).
+/// What the controllers assume about the vehicle: its mass and the actuator constants.
+///
+/// The controllers take these as input and hold no values of their own: the one source of the
+/// vehicle's numbers is the plant parameters (`valhil_plant::params::PlantParams`, the paper's
+/// values by default, overridden by the config's `[plant]` table, which is also what a
+/// hardware config sets). The runtime turns them into `VehicleConstants` in one function
+/// (`vehicle_constants` in the runtime's config module, a crate that sees both controllers and
+/// plant). There is deliberately no `Default`, so no stale copy of the plant's numbers can be
+/// used by accident.
+///
+/// ```
+/// use valhil_controllers::VehicleConstants;
+/// let v = VehicleConstants {
+///     mass_kg: 2.0, gravity_m_s2: 9.81, thrust_coeff: 3.31e-5, drag_coeff: 7.5e-6,
+///     omega_max_rad_s: 500.0, arm_min_m: 0.20, arm_max_m: 0.30, arm_nominal_m: 0.25,
+///     standard_arm_m: 0.25,
+/// };
+/// assert!((v.hover_omega_rad_s() - 384.95).abs() < 0.01); // eq 13, Table II
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct VehicleConstants {
     /// Total mass (kg).
     pub mass_kg: f64,
@@ -81,22 +126,6 @@ pub struct VehicleConstants {
     pub arm_nominal_m: f64,
     /// Fixed arm of the standard airframe (m).
     pub standard_arm_m: f64,
-}
-
-impl Default for VehicleConstants {
-    fn default() -> Self {
-        Self {
-            mass_kg: 2.0,
-            gravity_m_s2: 9.81,
-            thrust_coeff: 3.31e-5,
-            drag_coeff: 7.5e-6,
-            omega_max_rad_s: 500.0,
-            arm_min_m: 0.20,
-            arm_max_m: 0.30,
-            arm_nominal_m: 0.25,
-            standard_arm_m: 0.25,
-        }
-    }
 }
 
 impl VehicleConstants {
@@ -135,7 +164,7 @@ impl VehicleConstants {
 
     /// Eq 13: hover speed (rad/s).
     pub fn hover_omega_rad_s(&self) -> f64 {
-        (self.mass_kg * self.gravity_m_s2 / (4.0 * self.thrust_coeff)).sqrt()
+        (self.mass_kg * self.gravity_m_s2 / (MOTOR_COUNT as f64 * self.thrust_coeff)).sqrt()
     }
 }
 
@@ -151,4 +180,20 @@ pub mod prelude {
     pub use crate::path::{PathFollower, Reference};
     pub use crate::pid::{AntiWindup, DerivativeMode, Pid, PidConfig};
     pub use crate::{Airframe, ConfigError, VehicleConstants};
+}
+
+/// Test data: the paper's 2 kg vehicle (section V), for the unit tests of this crate only.
+#[cfg(test)]
+pub(crate) fn paper_vehicle() -> VehicleConstants {
+    VehicleConstants {
+        mass_kg: 2.0,
+        gravity_m_s2: 9.81,
+        thrust_coeff: 3.31e-5,
+        drag_coeff: 7.5e-6,
+        omega_max_rad_s: 500.0,
+        arm_min_m: 0.20,
+        arm_max_m: 0.30,
+        arm_nominal_m: 0.25,
+        standard_arm_m: 0.25,
+    }
 }

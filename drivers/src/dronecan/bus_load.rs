@@ -3,10 +3,12 @@
 //! worst-case bit stuffing, interframe space included).
 //!
 //! [`crate::emulated::sensors::bus_load`] and [`esc_bus_load`] give the traffic of the
-//! emulated sensors and of the ESC loop at their configured rates.
+//! emulated sensors and of the ESC loop at their configured rates. This module sits with the
+//! DroneCAN codec because it counts the frames that codec produces; [`esc_bus_load`] reads the
+//! ESC driver's and the emulated ESCs' configurations (their rates and node IDs) for that.
 //!
 //! ```
-//! use valhil_drivers::bus_load::esc_bus_load;
+//! use valhil_drivers::dronecan::bus_load::esc_bus_load;
 //! use valhil_drivers::emulated::escs::EmulatedEscConfig;
 //! use valhil_drivers::esc::EscDriverConfig;
 //! let load = esc_bus_load(&EscDriverConfig::default(), &EmulatedEscConfig::default());
@@ -25,6 +27,7 @@ use crate::dronecan::{
 };
 use crate::emulated::escs::EmulatedEscConfig;
 use crate::esc::{CommandKind, EscDriverConfig};
+use valhil_controllers::MOTOR_COUNT;
 
 /// Bit rate the percentages refer to: 1 Mbit/s.
 pub const ONE_MBIT_PER_S: f64 = 1_000_000.0;
@@ -176,7 +179,7 @@ pub fn esc_bus_load(driver: &EscDriverConfig, escs: &EmulatedEscConfig) -> BusLo
         1.0,
         &NodeStatus::default(),
     ));
-    for m in 0..4 {
+    for m in 0..MOTOR_COUNT {
         load.push(TrafficItem::of(
             &format!("esc.Status (M{})", m + 1),
             escs.node_of_motor(m),
