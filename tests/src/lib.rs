@@ -1,5 +1,8 @@
 //! End-to-end tests of valhil across processes live in `tests/tests/`. This library finds the
-//! `valhil` binary for them.
+//! `valhil` binary for them and holds the harness they share ([`run`]: a `valhil run` spawned,
+//! watched and stopped; process helpers), which the logger crate's tests use as well.
+
+pub mod run;
 
 use std::path::PathBuf;
 

@@ -4,151 +4,25 @@
 //! the crash. Each run has its own prefix and its own shm bus; bounds are generous, no test
 //! asserts a time.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::sync::mpsc::Receiver;
+use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-use serde_json::Value;
 use valhil_runtime::samples::{ActuatorCommand, Event, NodeId, PlantTruth, event_code, now_ns};
 use valhil_runtime::services::{ServiceSet, Stream};
+use valhil_tests::run::{DEADLINE, Run, node_pid, scratch, serial, signal, unique, wait_for};
 use valhil_tests::valhil_bin;
-
-/// One HIL run at a time from this file: each is a handful of real-time processes.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// The overall deadline of every wait in these tests.
-const DEADLINE: Duration = Duration::from_secs(90);
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("valhil-arming-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// A prefix and a shm bus of this test's own.
 fn names(tag: &str) -> (String, String) {
-    let p = format!("arm{tag}{}", std::process::id());
+    let p = unique(&format!("arm{tag}"));
     let bus = format!("shm:{p}");
     (p, bus)
 }
 
-/// A running `valhil run` with its stderr lines collected on a thread.
-struct Run {
-    child: Option<Child>,
-    stderr: Receiver<String>,
-    log: Vec<String>,
-}
-
-impl Run {
-    fn start(dir: &Path, cfg: &Path, bus: &str, extra: &[&str]) -> Self {
-        Self::start_with(Command::new(valhil_bin()), dir, cfg, bus, extra)
-    }
-
-    fn start_with(mut cmd: Command, dir: &Path, cfg: &Path, bus: &str, extra: &[&str]) -> Self {
-        let mut child = cmd
-            .args(["run", "--json", "--no-logger", "--bus", bus, "--config"])
-            .arg(cfg)
-            .args(extra)
-            .current_dir(dir)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn valhil run");
-        let stderr = child.stderr.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for l in BufReader::new(stderr).lines().map_while(Result::ok) {
-                if tx.send(l).is_err() {
-                    break;
-                }
-            }
-        });
-        Self {
-            child: Some(child),
-            stderr: rx,
-            log: Vec::new(),
-        }
-    }
-
-    fn pump(&mut self) {
-        while let Ok(l) = self.stderr.try_recv() {
-            self.log.push(l);
-        }
-    }
-
-    fn log_has(&mut self, needle: &str) -> bool {
-        self.pump();
-        self.log.iter().any(|l| l.contains(needle))
-    }
-
-    fn text(&mut self) -> String {
-        self.pump();
-        self.log.join("\n")
-    }
-
-    /// Whether it has ended by itself.
-    fn ended(&mut self) -> bool {
-        self.child
-            .as_mut()
-            .is_some_and(|c| matches!(c.try_wait(), Ok(Some(_))))
-    }
-
-    /// SIGINT (unless it has ended), then its summary.
-    fn finish(mut self) -> (Value, String) {
-        let mut child = self.child.take().expect("running");
-        if let Ok(None) = child.try_wait() {
-            // SAFETY: kill(2) on our own child.
-            unsafe {
-                libc::kill(child.id() as i32, libc::SIGINT);
-            }
-        }
-        let out = child.wait_with_output().unwrap();
-        let mut log = std::mem::take(&mut self.log);
-        while let Ok(l) = self.stderr.recv_timeout(Duration::from_secs(5)) {
-            log.push(l);
-        }
-        let log = log.join("\n");
-        let doc: Value = serde_json::from_slice(&out.stdout)
-            .unwrap_or_else(|e| panic!("summary JSON ({e}); stderr:\n{log}"));
-        (doc, log)
-    }
-
-    /// Waits for a run that ended by itself and gives its exit status and stderr.
-    fn finish_ended(mut self) -> (Option<i32>, String) {
-        let child = self.child.take().expect("running");
-        let out = child.wait_with_output().unwrap();
-        let mut log = std::mem::take(&mut self.log);
-        while let Ok(l) = self.stderr.recv_timeout(Duration::from_secs(5)) {
-            log.push(l);
-        }
-        (out.status.code(), log.join("\n"))
-    }
-}
-
-impl Drop for Run {
-    /// A failed test does not leave its run flying.
-    fn drop(&mut self) {
-        if let Some(c) = &mut self.child
-            && let Ok(None) = c.try_wait()
-        {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-fn wait_for(what: &str, t0: Instant, f: &mut dyn FnMut() -> bool) {
-    while !f() {
-        assert!(t0.elapsed() < DEADLINE, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(10));
-    }
+/// `valhil run --bus bus --config cfg extra…` in `dir`.
+fn start(dir: &Path, cfg: &Path, bus: &str, extra: &[&str]) -> Run {
+    Run::builder(dir).bus(bus).config(cfg).args(extra).spawn()
 }
 
 fn observer(prefix: &str) -> ServiceSet {
@@ -157,19 +31,6 @@ fn observer(prefix: &str) -> ServiceSet {
         .node_name("arming-observer")
         .build()
         .unwrap()
-}
-
-fn pid_of_node(node: &str, prefix: &str) -> i32 {
-    let out = Command::new("pgrep")
-        .args(["-f", &format!("node {node} --config .* --prefix {prefix}$")])
-        .output()
-        .expect("pgrep");
-    let pids: Vec<i32> = String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter_map(|l| l.trim().parse().ok())
-        .collect();
-    assert_eq!(pids.len(), 1, "one {node} node of {prefix}: {pids:?}");
-    pids[0]
 }
 
 fn operator(verb: &str, prefix: &str) -> Output {
@@ -198,10 +59,9 @@ fn wait_event(
     node: NodeId,
     code: u32,
     what: &str,
-    t0: Instant,
 ) -> String {
     let mut got = None;
-    wait_for(what, t0, &mut || {
+    wait_for(what, || {
         let _ = events.drain(|e| {
             if got.is_none() && e.node_id() == node && e.code == code {
                 got = Some(e.message().to_string());
@@ -217,7 +77,7 @@ fn wait_event(
 /// the way to arm, before it makes its run folder, opens a bus or spawns a node.
 #[test]
 fn auto_arm_on_a_real_bus_is_refused_before_anything_starts() {
-    let dir = scratch("can0");
+    let dir = scratch("arming-can0");
     let out = Command::new(valhil_bin())
         .args(["run", "--no-logger", "--duration", "5", "--bus", "can0"])
         .current_dir(&dir)
@@ -245,8 +105,7 @@ fn arming_with_the_controller_stopped_sends_no_rotor_command() {
     use valhil_drivers::can::{BusOptions, open_bus};
     use valhil_drivers::dronecan::{Decoder, KnownMessage, ReassemblerConfig};
     let _one = serial();
-    let t0 = Instant::now();
-    let dir = scratch("stale");
+    let dir = scratch("arming-stale");
     let (prefix, bus) = names("stale");
     let cfg = dir.join("stale.toml");
     std::fs::write(
@@ -283,23 +142,20 @@ fn arming_with_the_controller_stopped_sends_no_rotor_command() {
             }
         }
     });
-    let mut run = Run::start(&dir, &cfg, &bus, &["--duration", "120"]);
+    let mut run = start(&dir, &cfg, &bus, &["--duration", "120"]);
     // Disarmed, the controller computes non-zero rotor speeds (it holds the vehicle's
     // position): what a stale command would release.
     let mut last: Option<ActuatorCommand> = None;
     let mut n = 0;
-    wait_for("commands from the control node", t0, &mut || {
+    wait_for("commands from the control node", || {
         let _ = commands.drain(|c| {
             n += 1;
             last = Some(*c);
         });
         n > 200
     });
-    let control = pid_of_node("control", &prefix);
-    // SAFETY: kill(2) on the control node pgrep found.
-    unsafe {
-        libc::kill(control, libc::SIGSTOP);
-    }
+    let control = node_pid("control", &prefix);
+    signal(control, libc::SIGSTOP);
     let _ = commands.drain(|c| last = Some(*c));
     let stale = last.expect("a command");
     assert!(
@@ -309,26 +165,19 @@ fn arming_with_the_controller_stopped_sends_no_rotor_command() {
     let before_arm = now_ns();
     // Arm (the reply may come before or after the watchdog trips; the events tell).
     let _ = operator("arm", &prefix);
-    wait_event(
-        &mut events,
-        NodeId::Actuators,
-        event_code::ARMED,
-        "arming",
-        t0,
-    );
+    wait_event(&mut events, NodeId::Actuators, event_code::ARMED, "arming");
     let why = wait_event(
         &mut events,
         NodeId::Actuators,
         event_code::FAILSAFE,
         "the watchdog's failsafe",
-        t0,
     );
     assert!(why.contains("no fresh actuator command"), "{why}");
     // Every ESC command from before arming until well after the failsafe: all zero.
     let mut seen_after_arm = 0u64;
     let mut nonzero = Vec::new();
     let mut after_failsafe = 0;
-    wait_for("ESC commands on the bus", t0, &mut || {
+    wait_for("ESC commands on the bus", || {
         while let Ok((t, v)) = esc_cmds.try_recv() {
             if t >= before_arm {
                 seen_after_arm += 1;
@@ -340,10 +189,7 @@ fn arming_with_the_controller_stopped_sends_no_rotor_command() {
         }
         after_failsafe > 200
     });
-    // SAFETY: kill(2) on the control node pgrep found.
-    unsafe {
-        libc::kill(control, libc::SIGCONT);
-    }
+    signal(control, libc::SIGCONT);
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     reader.join().unwrap();
     let log = run.text();
@@ -353,7 +199,7 @@ fn arming_with_the_controller_stopped_sends_no_rotor_command() {
         nonzero.len(),
         nonzero.first()
     );
-    let _ = run.finish();
+    run.finish().summary();
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -363,7 +209,7 @@ fn arming_with_the_controller_stopped_sends_no_rotor_command() {
 fn too_heavy_says_so_at_start_and_arming_is_refused() {
     let _one = serial();
     let t0 = Instant::now();
-    let dir = scratch("heavy");
+    let dir = scratch("arming-heavy");
     let (prefix, bus) = names("heavy");
     let cfg = dir.join("heavy.toml");
     std::fs::write(
@@ -373,15 +219,13 @@ fn too_heavy_says_so_at_start_and_arming_is_refused() {
     .unwrap();
     let s = observer(&prefix);
     let mut events = s.subscriber::<Event>(Stream::Events).unwrap();
-    let mut run = Run::start(
+    let mut run = start(
         &dir,
         &cfg,
         &bus,
         &["--duration", "120", "--payload-kg", "2"],
     );
-    wait_for("the warning at start", t0, &mut || {
-        run.log_has("cannot take off")
-    });
+    wait_for("the warning at start", || run.log_has("cannot take off"));
     let log = run.text();
     assert!(
         log.contains("4.00 kg") && log.contains("3.374 kg") && log.contains("w_max = 500"),
@@ -406,10 +250,9 @@ fn too_heavy_says_so_at_start_and_arming_is_refused() {
         NodeId::Actuators,
         event_code::ARM_REFUSED,
         "the refusal in the event log",
-        t0,
     );
     assert!(ev.starts_with("arming refused"), "{ev}");
-    let (doc, log) = run.finish();
+    let (doc, log) = run.finish().summary_and_stderr();
     assert_eq!(doc["max_altitude_m"], 0.0, "{doc}\n{log}");
     assert!(!log.contains("] Info: armed"), "{log}");
     std::fs::remove_dir_all(&dir).ok();
@@ -420,7 +263,7 @@ fn too_heavy_says_so_at_start_and_arming_is_refused() {
 fn arming_without_escs_is_refused_as_esc_lost() {
     let _one = serial();
     let t0 = Instant::now();
-    let dir = scratch("noesc");
+    let dir = scratch("arming-noesc");
     let (prefix, bus) = names("noesc");
     let cfg = dir.join("noesc.toml");
     std::fs::write(
@@ -432,20 +275,19 @@ fn arming_without_escs_is_refused_as_esc_lost() {
     .unwrap();
     let s = observer(&prefix);
     let mut events = s.subscriber::<Event>(Stream::Events).unwrap();
-    let run = Run::start(&dir, &cfg, &bus, &["--duration", "120"]);
+    let run = start(&dir, &cfg, &bus, &["--duration", "120"]);
     wait_event(
         &mut events,
         NodeId::Actuators,
         event_code::NODE_START,
         "the actuator node",
-        t0,
     );
     let err = arm_refusal(&prefix, &["the actuator node did not"], t0);
     assert!(
         err.contains("arming refused") && err.contains("ESC of motor 1 lost"),
         "{err}"
     );
-    let _ = run.finish();
+    run.finish().summary();
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -455,7 +297,7 @@ fn arming_without_escs_is_refused_as_esc_lost() {
 fn arming_without_a_state_estimate_is_refused_as_stale() {
     let _one = serial();
     let t0 = Instant::now();
-    let dir = scratch("nostate");
+    let dir = scratch("arming-nostate");
     let (prefix, bus) = names("nostate");
     let cfg = dir.join("nostate.toml");
     std::fs::write(
@@ -465,13 +307,13 @@ fn arming_without_a_state_estimate_is_refused_as_stale() {
         ),
     )
     .unwrap();
-    let run = Run::start(&dir, &cfg, &bus, &["--duration", "120"]);
+    let run = start(&dir, &cfg, &bus, &["--duration", "120"]);
     let err = arm_refusal(&prefix, &["ESC of motor", "the actuator node did not"], t0);
     assert!(
         err.contains("arming refused") && err.contains("state estimate stale"),
         "{err}"
     );
-    let _ = run.finish();
+    run.finish().summary();
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -502,8 +344,7 @@ fn thread_schedulers(pid: i32) -> Vec<(i32, i32, i32)> {
 #[test]
 fn realtime_priority_is_applied_to_the_control_loop() {
     let _one = serial();
-    let t0 = Instant::now();
-    let dir = scratch("rt");
+    let dir = scratch("arming-rt");
     let (prefix, bus) = names("rt");
     let cfg = dir.join("rt.toml");
     std::fs::write(
@@ -513,16 +354,15 @@ fn realtime_priority_is_applied_to_the_control_loop() {
     .unwrap();
     let s = observer(&prefix);
     let mut events = s.subscriber::<Event>(Stream::Events).unwrap();
-    let run = Run::start(&dir, &cfg, &bus, &["--duration", "120"]);
+    let run = start(&dir, &cfg, &bus, &["--duration", "120"]);
     let start = wait_event(
         &mut events,
         NodeId::Control,
         event_code::NODE_START,
         "the control node's start",
-        t0,
     );
     assert!(start.contains("SCHED_FIFO 10"), "{start}");
-    let control = pid_of_node("control", &prefix);
+    let control = node_pid("control", &prefix);
     let threads = thread_schedulers(control);
     // The loop runs on the node's main thread (tid = pid).
     assert!(
@@ -531,7 +371,7 @@ fn realtime_priority_is_applied_to_the_control_loop() {
             .any(|&(tid, p, prio)| tid == control && p == libc::SCHED_FIFO && prio == 10),
         "{threads:?}"
     );
-    let sensors = pid_of_node("sensors", &prefix);
+    let sensors = node_pid("sensors", &prefix);
     assert!(
         thread_schedulers(sensors)
             .iter()
@@ -543,7 +383,7 @@ fn realtime_priority_is_applied_to_the_control_loop() {
         .subscriber::<valhil_runtime::samples::LoopHealth>(Stream::Health(NodeId::Control))
         .unwrap();
     let mut h = None;
-    wait_for("the control loop's health", t0, &mut || {
+    wait_for("the control loop's health", || {
         if let Ok(Some(x)) = health.latest() {
             h = Some(x);
         }
@@ -559,14 +399,14 @@ fn realtime_priority_is_applied_to_the_control_loop() {
         .subscriber::<valhil_runtime::samples::LoopHealth>(Stream::Health(NodeId::Sensors))
         .unwrap();
     let mut hs = None;
-    wait_for("the sensors loop's health", t0, &mut || {
+    wait_for("the sensors loop's health", || {
         if let Ok(Some(x)) = sensors_health.latest() {
             hs = Some(x);
         }
         hs.is_some()
     });
     assert_eq!(hs.unwrap().rt_policy, libc::SCHED_OTHER);
-    let (doc, log) = run.finish();
+    let (doc, log) = run.finish().summary_and_stderr();
     let rt = &doc["loops"]["control"]["realtime"];
     assert_eq!(rt["policy"], "SCHED_FIFO", "{doc}\n{log}");
     assert_eq!(rt["priority"], 10, "{doc}");
@@ -595,8 +435,7 @@ fn strict_realtime_refused_by_the_system_fails_the_start_naming_the_key() {
         c
     };
     let _one = serial();
-    let t0 = Instant::now();
-    let dir = scratch("strict");
+    let dir = scratch("arming-strict");
     let (prefix, bus) = names("strict");
     let cfg = dir.join("strict.toml");
     std::fs::write(
@@ -626,9 +465,15 @@ fn strict_realtime_refused_by_the_system_fails_the_start_naming_the_key() {
     );
     // The run: its control node fails to start, so the whole run fails at start (every node
     // stopped and reaped) with the node-failure status and the key named.
-    let mut run = Run::start_with(no_nice(), &dir, &cfg, &bus, &["--duration", "120"]);
-    wait_for("the run to end", t0, &mut || run.ended());
-    let (code, log) = run.finish_ended();
+    let mut run = Run::builder(&dir)
+        .command(no_nice())
+        .bus(&bus)
+        .config(&cfg)
+        .args(["--duration", "120"])
+        .spawn();
+    wait_for("the run to end", || run.ended());
+    let done = run.wait();
+    let (code, log) = (done.code, done.stderr);
     assert!(
         log.contains("run.realtime.control") && log.contains("the control node failed at start"),
         "{log}"
@@ -658,8 +503,7 @@ fn crash_run(
         valhil_runtime::services::SampleSubscriber<Event>,
     ),
 ) {
-    let t0 = Instant::now();
-    let dir = scratch(tag);
+    let dir = scratch(&format!("arming-{tag}"));
     let (prefix, bus) = names(tag);
     let cfg = dir.join("crash.toml");
     std::fs::write(
@@ -670,9 +514,9 @@ fn crash_run(
     let s = observer(&prefix);
     let events = s.subscriber::<Event>(Stream::Events).unwrap();
     let mut truth = s.subscriber::<PlantTruth>(Stream::Truth).unwrap();
-    let mut run = Run::start(&dir, &cfg, &bus, &["--duration", "300"]);
+    let mut run = start(&dir, &cfg, &bus, &["--duration", "300"]);
     let mut z = 0.0;
-    wait_for("altitude above 1 m", t0, &mut || {
+    wait_for("altitude above 1 m", || {
         let _ = truth.drain(|t| z = t.position_m[2]);
         z > 1.0
     });
@@ -682,7 +526,7 @@ fn crash_run(
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    wait_for("the crash report", t0, &mut || {
+    wait_for("the crash report", || {
         run.log_has("plant crashed: touchdown")
     });
     let msg = run
@@ -709,7 +553,6 @@ fn number_after(msg: &str, key: &str) -> f64 {
 #[test]
 fn stop_on_crash_false_reports_the_crash_at_once_and_flies_on() {
     let _one = serial();
-    let t0 = Instant::now();
     let (mut run, msg, prefix, dir, (_s, mut events)) = crash_run("crashgo", false);
     let speed = number_after(&msg, "touchdown");
     let tilt = number_after(&msg, "tilt");
@@ -720,14 +563,13 @@ fn stop_on_crash_false_reports_the_crash_at_once_and_flies_on() {
         NodeId::Plant,
         event_code::CRASH,
         "the crash event",
-        t0,
     );
     assert!(msg.ends_with(&ev), "{ev} / {msg}");
     // The run goes on: the plant keeps publishing, crashed and on the ground.
     let s = observer(&prefix);
     let mut truth = s.subscriber::<PlantTruth>(Stream::Truth).unwrap();
     let mut after = 0;
-    wait_for("the plant after the crash", t0, &mut || {
+    wait_for("the plant after the crash", || {
         let _ = truth.drain(|t| {
             if t.crashed != 0 && t.position_m[2] == 0.0 {
                 after += 1;
@@ -736,7 +578,7 @@ fn stop_on_crash_false_reports_the_crash_at_once_and_flies_on() {
         after > 500
     });
     assert!(!run.ended(), "the run ended: {}", run.text());
-    let (doc, log) = run.finish();
+    let (doc, log) = run.finish().summary_and_stderr();
     assert_eq!(doc["crashed"], true, "{doc}");
     assert_eq!(doc["final_altitude_m"], 0.0, "{doc}");
     assert!(!log.contains("ending the run (run.stop_on_crash"), "{log}");
@@ -747,11 +589,10 @@ fn stop_on_crash_false_reports_the_crash_at_once_and_flies_on() {
 #[test]
 fn stop_on_crash_true_ends_the_run() {
     let _one = serial();
-    let t0 = Instant::now();
     let (mut run, msg, _prefix, dir, _events) = crash_run("crashstop", true);
     assert!(number_after(&msg, "touchdown") > 2.0, "{msg}");
-    wait_for("the run to end", t0, &mut || run.ended());
-    let (doc, log) = run.finish();
+    wait_for("the run to end", || run.ended());
+    let (doc, log) = run.finish().summary_and_stderr();
     assert_eq!(doc["crashed"], true, "{doc}");
     assert!(
         log.contains("the plant crashed, ending the run (run.stop_on_crash = true)"),

@@ -9,21 +9,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
+use valhil_tests::run::{Run, scratch, serial, signal, unique, write_config};
 use valhil_tests::valhil_bin;
-
-/// One at a time: each is several processes on a small machine, and the bus test compares
-/// directory listings.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("valhil-bounds-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// A plant stepper speed the Tic boards cannot be set to (1 m/s is 2e9 Tic speed units at
 /// 200 000 microsteps/m; the Tic's limit is 5e8): the boards' set-up fails in the actuators
@@ -33,23 +20,19 @@ fn scratch(name: &str) -> PathBuf {
 #[test]
 fn a_tic_setup_failure_is_a_start_failure_of_the_run() {
     let _one = serial();
-    let dir = scratch("ticfail");
-    let prefix = format!("ticfail{}", std::process::id());
-    let cfg = dir.join("ticfail.toml");
-    std::fs::write(
-        &cfg,
-        format!("[run]\nprefix = \"{prefix}\"\n[plant.stepper]\nmax_speed_m_s = 1.0\n"),
-    )
-    .unwrap();
-    let out = Command::new(valhil_bin())
-        .args(["run", "--json", "--no-logger", "--duration", "20"])
-        .args(["--bus", &format!("shm:ticfail{}", std::process::id())])
-        .arg("--config")
-        .arg(&cfg)
-        .current_dir(&dir)
-        .output()
-        .expect("spawn valhil run");
-    let stderr = String::from_utf8_lossy(&out.stderr);
+    let dir = scratch("bounds-ticfail");
+    let prefix = unique("ticfail");
+    let cfg = write_config(
+        &dir,
+        "ticfail.toml",
+        &format!("[run]\nprefix = \"{prefix}\"\n[plant.stepper]\nmax_speed_m_s = 1.0\n"),
+    );
+    let out = Run::builder(&dir)
+        .args(["--duration", "20"])
+        .bus(&format!("shm:{prefix}"))
+        .config(&cfg)
+        .output();
+    let stderr = &out.stderr;
     assert!(
         stderr.contains("the Tic boards failed to start")
             && stderr.contains("plant.stepper.max_speed_m_s")
@@ -61,7 +44,7 @@ fn a_tic_setup_failure_is_a_start_failure_of_the_run() {
         "the supervisor saw the start failure: {stderr}"
     );
     assert_eq!(
-        out.status.code(),
+        out.code,
         Some(valhil_runtime::run::exit_code::NODE_FAILURE),
         "a start failure is a node failure: {stderr}"
     );
@@ -116,7 +99,7 @@ fn bus_files() -> BTreeSet<PathBuf> {
 fn a_killed_bus_participant_leaves_nothing_valhil_clean_misses() {
     use valhil_drivers::can::{BusOptions, CanBus, open_bus};
     let _one = serial();
-    let bus = format!("shm:killed{}", std::process::id());
+    let bus = format!("shm:{}", unique("killed"));
     let before = bus_files();
     let mut child = Command::new(valhil_bin())
         .args(["emulate", "esc", "--bus", &bus])
@@ -145,10 +128,7 @@ fn a_killed_bus_participant_leaves_nothing_valhil_clean_misses() {
         !new.is_empty(),
         "the bus participant's files carry the valhil_bus_ prefix (none appeared)"
     );
-    // SAFETY: kill(2) on our own child.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGKILL);
-    }
+    signal(child.id() as i32, libc::SIGKILL);
     child.wait().unwrap();
     let out = Command::new(valhil_bin())
         .args(["clean", "--json"])

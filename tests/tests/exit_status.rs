@@ -3,89 +3,40 @@
 //! file). Each run has its own prefix and its own shm bus; no test asserts a time.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
 
 use serde_json::Value;
 use valhil_runtime::samples::{ActuatorCommand, PlantTruth};
 use valhil_runtime::services::{ServiceSet, Stream};
-use valhil_tests::valhil_bin;
-
-/// One HIL run at a time: each is a handful of real-time processes on a small machine.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("valhil-exit-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use valhil_tests::run::{
+    Run, kill_leftovers, node_pid, pids_of, scratch, serial, signal, unique, valhil, wait_for,
+    write_config,
+};
 
 /// A config file of the test's own: its prefix, the auto-armed simulated plant, `extra` TOML.
 fn config(dir: &Path, prefix: &str, extra: &str) -> PathBuf {
-    let p = dir.join(format!("{prefix}.toml"));
-    std::fs::write(
-        &p,
-        format!(
+    write_config(
+        dir,
+        &format!("{prefix}.toml"),
+        &format!(
             "[run]\nprefix = \"{prefix}\"\nauto_arm = true\nsimulated_plant = true\n{extra}\n[run.tic]\nports = [\"emulated\"]\n"
         ),
     )
-    .unwrap();
-    p
 }
 
-fn valhil(args: &[&str], dir: &Path) -> Output {
-    Command::new(valhil_bin())
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .expect("spawn valhil")
-}
-
-/// Starts `valhil run args` with its stderr to `stderr.log` in `dir` (read by [`finish`]).
-fn spawn_run(args: &[&str], dir: &Path) -> (Child, PathBuf) {
-    let log = dir.join("run.stderr");
-    let child = Command::new(valhil_bin())
-        .arg("run")
-        .args(args)
-        .current_dir(dir)
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(&log).unwrap())
+/// Starts `valhil run --json --no-logger --duration D --bus B --config C` in `dir`.
+fn spawn_run(dir: &Path, duration_s: &str, bus: &str, cfg: &Path) -> Run {
+    Run::builder(dir)
+        .args(["--duration", duration_s])
+        .bus(bus)
+        .config(cfg)
         .spawn()
-        .expect("spawn valhil run");
-    (child, log)
 }
 
-fn pids_of(pattern: &str) -> Vec<i32> {
-    let out = Command::new("pgrep")
-        // `--`: a pattern may start with `--prefix`.
-        .args(["-f", "--", pattern])
-        .output()
-        .expect("pgrep");
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter_map(|l| l.trim().parse().ok())
-        .collect()
-}
-
-fn kill(pid: i32, sig: i32) {
-    // SAFETY: kill(2) on a pid this test started or found by its own prefix.
-    unsafe {
-        libc::kill(pid, sig);
-    }
-}
-
-/// Waits (generous deadline) until `f` holds.
-fn wait_for(what: &str, mut f: impl FnMut() -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(90);
-    while !f() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(10));
-    }
+/// The run's exit status, summary and stderr, after it ended.
+fn finish(run: Run) -> (Option<i32>, Value, String) {
+    let done = run.wait();
+    let doc = done.summary();
+    (done.code, doc, done.stderr)
 }
 
 /// Waits until the run `prefix` is flying: commands flow and the plant is above `min_z_m`.
@@ -108,25 +59,9 @@ fn wait_flying(prefix: &str, min_z_m: f64) {
     });
 }
 
-/// The run's exit status, summary and stderr, after it ended.
-fn finish((run, log): (Child, PathBuf)) -> (Option<i32>, Value, String) {
-    let out = run.wait_with_output().unwrap();
-    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
-    let doc: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("summary JSON ({e}); stderr: {stderr}"));
-    (out.status.code(), doc, stderr)
-}
-
-/// Kills every process of the run `prefix` (nodes, logger) that is still there.
-fn kill_leftovers(prefix: &str) {
-    for pid in pids_of(&format!("--prefix {prefix}")) {
-        kill(pid, libc::SIGKILL);
-    }
-}
-
 #[test]
 fn bad_duration_and_loopback_bus_are_refused_before_any_node_starts() {
-    let dir = scratch("refuse");
+    let dir = scratch("exit-refuse");
     for (args, needle) in [
         (vec!["--duration", "NaN"], "--duration NaN"),
         (vec!["--duration", "0"], "--duration 0"),
@@ -171,30 +106,18 @@ fn bad_duration_and_loopback_bus_are_refused_before_any_node_starts() {
 #[test]
 fn a_second_run_on_a_bus_is_refused_with_the_owner_and_the_bus_is_free_after_kill_9() {
     let _one = serial();
-    let dir = scratch("lock");
+    let dir = scratch("exit-lock");
     let bus = format!("shm:exitlock{}", std::process::id());
     let lock = valhil_runtime::buslock::lock_path(&bus).unwrap();
-    let first_prefix = format!("lockA{}", std::process::id());
+    let first_prefix = unique("lockA");
     let cfg_a = config(&dir, &first_prefix, "");
-    let first = spawn_run(
-        &[
-            "--no-logger",
-            "--json",
-            "--duration",
-            "120",
-            "--bus",
-            &bus,
-            "--config",
-            cfg_a.to_str().unwrap(),
-        ],
-        &dir,
-    );
-    let owner = format!("{first_prefix} {}", first.0.id());
+    let first = spawn_run(&dir, "120", &bus, &cfg_a);
+    let owner = format!("{first_prefix} {}", first.pid());
     wait_for("the first run's lock", || {
         std::fs::read_to_string(&lock).is_ok_and(|s| s.trim() == owner)
     });
     // Back to back: the first has not even started its nodes, maybe.
-    let second_prefix = format!("lockB{}", std::process::id());
+    let second_prefix = unique("lockB");
     let cfg_b = config(&dir, &second_prefix, "");
     let out = valhil(
         &[
@@ -219,13 +142,12 @@ fn a_second_run_on_a_bus_is_refused_with_the_owner_and_the_bus_is_free_after_kil
 
     // kill -9 of the first supervisor (and of its nodes, which are not this test's point).
     wait_flying(&first_prefix, 0.0);
-    kill(first.0.id() as i32, libc::SIGKILL);
-    let _ = first.0.wait_with_output();
+    first.kill9();
     kill_leftovers(&first_prefix);
     wait_for("the first run's nodes to be gone", || {
         pids_of(&format!("--prefix {first_prefix}")).is_empty()
     });
-    let third_prefix = format!("lockC{}", std::process::id());
+    let third_prefix = unique("lockC");
     let cfg_c = config(&dir, &third_prefix, "");
     let out = valhil(
         &[
@@ -258,27 +180,13 @@ fn a_second_run_on_a_bus_is_refused_with_the_owner_and_the_bus_is_free_after_kil
 #[test]
 fn a_node_that_dies_exits_3() {
     let _one = serial();
-    let dir = scratch("nodefail");
-    let prefix = format!("exitnf{}", std::process::id());
+    let dir = scratch("exit-nodefail");
+    let prefix = unique("exitnf");
     let cfg = config(&dir, &prefix, "restart = \"never\"");
     let bus = format!("shm:{prefix}");
-    let run = spawn_run(
-        &[
-            "--no-logger",
-            "--json",
-            "--duration",
-            "60",
-            "--bus",
-            &bus,
-            "--config",
-            cfg.to_str().unwrap(),
-        ],
-        &dir,
-    );
+    let run = spawn_run(&dir, "60", &bus, &cfg);
     wait_flying(&prefix, 0.0);
-    let victims = pids_of(&format!("node actuators --config .* --prefix {prefix}"));
-    assert_eq!(victims.len(), 1, "{victims:?}");
-    kill(victims[0], libc::SIGKILL);
+    signal(node_pid("actuators", &prefix), libc::SIGKILL);
     let (code, doc, stderr) = finish(run);
     assert_eq!(doc["node_failures"], 1, "{doc}");
     assert_eq!(doc["failsafes"], 0, "{doc}");
@@ -292,31 +200,17 @@ fn a_node_that_dies_exits_3() {
 #[test]
 fn a_failsafe_exits_4() {
     let _one = serial();
-    let dir = scratch("failsafe");
-    let prefix = format!("exitfs{}", std::process::id());
+    let dir = scratch("exit-failsafe");
+    let prefix = unique("exitfs");
     let cfg = config(
         &dir,
         &prefix,
         "restart = \"on_failure\"\nrestart_delay_s = 1.0\n[mission]\naltitude_m = 1.0\n[plant.ground]\ncrash_speed_m_s = 10.0\ncrash_tilt_rad = 1.5",
     );
     let bus = format!("shm:{prefix}");
-    let run = spawn_run(
-        &[
-            "--no-logger",
-            "--json",
-            "--duration",
-            "8",
-            "--bus",
-            &bus,
-            "--config",
-            cfg.to_str().unwrap(),
-        ],
-        &dir,
-    );
+    let run = spawn_run(&dir, "8", &bus, &cfg);
     wait_flying(&prefix, 0.0);
-    let victims = pids_of(&format!("node control --config .* --prefix {prefix}"));
-    assert_eq!(victims.len(), 1, "{victims:?}");
-    kill(victims[0], libc::SIGKILL);
+    signal(node_pid("control", &prefix), libc::SIGKILL);
     let (code, doc, stderr) = finish(run);
     assert!(doc["failsafes"].as_u64() >= Some(1), "{doc}");
     assert_eq!(doc["crashed"], false, "{doc}");
@@ -329,31 +223,17 @@ fn a_failsafe_exits_4() {
 #[test]
 fn a_crash_exits_5() {
     let _one = serial();
-    let dir = scratch("crash");
-    let prefix = format!("exitcr{}", std::process::id());
+    let dir = scratch("exit-crash");
+    let prefix = unique("exitcr");
     let cfg = config(
         &dir,
         &prefix,
         "restart = \"on_failure\"\nrestart_delay_s = 20.0",
     );
     let bus = format!("shm:{prefix}");
-    let run = spawn_run(
-        &[
-            "--no-logger",
-            "--json",
-            "--duration",
-            "60",
-            "--bus",
-            &bus,
-            "--config",
-            cfg.to_str().unwrap(),
-        ],
-        &dir,
-    );
+    let run = spawn_run(&dir, "60", &bus, &cfg);
     wait_flying(&prefix, 3.0);
-    let victims = pids_of(&format!("node actuators --config .* --prefix {prefix}"));
-    assert_eq!(victims.len(), 1, "{victims:?}");
-    kill(victims[0], libc::SIGKILL);
+    signal(node_pid("actuators", &prefix), libc::SIGKILL);
     let (code, doc, stderr) = finish(run);
     assert_eq!(doc["crashed"], true, "{doc}");
     assert_eq!(code, Some(5), "{stderr}");

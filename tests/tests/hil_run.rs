@@ -1,21 +1,12 @@
 //! `valhil run` end to end: every node its own process, samples over iceoryx2, DroneCAN on
 //! the userspace shm bus, Tic boards on a pty. Bounds are generous; no test asserts a time.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::Value;
 use valhil_runtime::samples::{ActuatorCommand, Event, NodeId, event_code};
 use valhil_runtime::services::{ServiceSet, Stream};
-use valhil_tests::valhil_bin;
-
-/// One HIL run at a time: each is a handful of real-time processes on a small machine.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
+use valhil_tests::run::{Run, node_pid, scratch, serial, signal, wait_for, write_config};
 
 /// A shm CAN bus of this test's own: two simulated runs on one bus would drive each other's
 /// ESCs (`valhil run` refuses to start when it sees another controller's commands).
@@ -30,31 +21,21 @@ fn run_json(args: &[&str], dir: &std::path::Path) -> Value {
     run_json_with_status(args, dir, valhil_runtime::run::exit_code::OK)
 }
 
-/// Runs `valhil run` and asserts its exit status (`valhil_runtime::run::exit_code`) before
-/// reading its summary.
+/// Runs `valhil run` (with its logger) and asserts its exit status
+/// (`valhil_runtime::run::exit_code`) before reading its summary.
 fn run_json_with_status(args: &[&str], dir: &std::path::Path, status: i32) -> Value {
-    let out = Command::new(valhil_bin())
-        .arg("run")
+    let out = Run::builder(dir)
+        .with_logger()
         .args(args)
-        .args(["--bus", &own_bus(dir)])
-        .arg("--json")
-        .current_dir(dir)
-        .output()
-        .expect("spawn valhil run");
-    let stderr = String::from_utf8_lossy(&out.stderr);
+        .bus(&own_bus(dir))
+        .output();
     assert_eq!(
-        out.status.code(),
+        out.code,
         Some(status),
-        "valhil run's exit status: {stderr}"
+        "valhil run's exit status: {}",
+        out.stderr
     );
-    serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"))
-}
-
-fn scratch(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("valhil-e2e-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    out.summary()
 }
 
 fn check_loops(doc: &Value) {
@@ -73,7 +54,7 @@ fn check_loops(doc: &Value) {
 #[test]
 fn val_at_3_37_kg_reaches_altitude_and_tracks_over_shm() {
     let _one = serial();
-    let dir = scratch("val");
+    let dir = scratch("e2e-val");
     let doc = run_json(&[], &dir);
     assert_eq!(doc["airframe"], "val");
     assert!((doc["mass_kg"].as_f64().unwrap() - 3.37).abs() < 1e-9);
@@ -153,7 +134,7 @@ fn check_candump(doc: &Value, dir: &std::path::Path) {
 #[test]
 fn standard_at_3_37_kg_does_not_track() {
     let _one = serial();
-    let dir = scratch("std");
+    let dir = scratch("e2e-std");
     // It loses the path, and at 3.37 kg it falls: the run ends on the crash with status 5.
     let doc = run_json_with_status(
         &["--airframe", "standard"],
@@ -167,55 +148,26 @@ fn standard_at_3_37_kg_does_not_track() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-fn pids_of(pattern: &str) -> Vec<i32> {
-    let out = Command::new("pgrep")
-        .args(["-f", pattern])
-        .output()
-        .expect("pgrep");
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter_map(|l| l.trim().parse().ok())
-        .collect()
-}
-
 /// kill -9 the control node mid-run: the actuators enter failsafe (seen in the event log),
 /// the supervisor restarts the node, and it rejoins (commands flow again).
 #[test]
 fn killed_control_node_trips_failsafe_and_rejoins() {
     let _one = serial();
-    let dir = scratch("kill");
-    let prefix = format!("kill{}", std::process::id());
-    let cfg = dir.join("kill.toml");
-    std::fs::write(
-        &cfg,
-        format!(
+    let dir = scratch("e2e-kill");
+    let prefix = valhil_tests::run::unique("kill");
+    let cfg = write_config(
+        &dir,
+        "kill.toml",
+        &format!(
             "[run]\nprefix = \"{prefix}\"\nauto_arm = true\npayload_kg = 0.0\nrestart = \"on_failure\"\nstop_on_crash = false\n[run.tic]\nports = [\"emulated\"]\n"
         ),
-    )
-    .unwrap();
-    let mut run = Command::new(valhil_bin())
-        .args([
-            "run",
-            "--json",
-            "--duration",
-            "40",
-            "--bus",
-            &own_bus(&dir),
-            "--config",
-        ])
-        .arg(&cfg)
-        .current_dir(&dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn valhil run");
-    let stderr = run.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for l in BufReader::new(stderr).lines().map_while(Result::ok) {
-            let _ = tx.send(l);
-        }
-    });
+    );
+    let run = Run::builder(&dir)
+        .with_logger()
+        .args(["--duration", "40"])
+        .bus(&own_bus(&dir))
+        .config(&cfg)
+        .spawn();
     let services = ServiceSet::builder()
         .prefix(&prefix)
         .node_name("e2e-observer")
@@ -225,34 +177,21 @@ fn killed_control_node_trips_failsafe_and_rejoins() {
     let mut commands = services
         .subscriber::<ActuatorCommand>(Stream::Command)
         .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let mut log = Vec::new();
-    let wait_for = |what: &str, f: &mut dyn FnMut() -> bool| {
-        while !f() {
-            assert!(Instant::now() < deadline, "timed out waiting for {what}");
-            std::thread::sleep(Duration::from_millis(10));
-        }
-    };
     // Armed and commands flowing.
     let mut armed = false;
-    wait_for("arming", &mut || {
+    wait_for("arming", || {
         let _ = events.drain(|e| armed |= e.code == event_code::ARMED);
         armed
     });
     let mut n = 0;
-    wait_for("commands", &mut || {
+    wait_for("commands", || {
         let _ = commands.drain(|_| n += 1);
         n > 100
     });
-    let victims = pids_of(&format!("node control --config .* --prefix {prefix}"));
-    assert_eq!(victims.len(), 1, "one control node: {victims:?}");
-    // SAFETY: kill(2) on the pid pgrep found.
-    unsafe {
-        libc::kill(victims[0], libc::SIGKILL);
-    }
+    signal(node_pid("control", &prefix), libc::SIGKILL);
     let mut failsafe = None;
     let mut restarted = false;
-    wait_for("failsafe and the restarted node", &mut || {
+    wait_for("failsafe and the restarted node", || {
         let _ = events.drain(|e| {
             if e.code == event_code::FAILSAFE && e.node_id() == NodeId::Actuators {
                 failsafe = Some(e.message().to_string());
@@ -267,28 +206,15 @@ fn killed_control_node_trips_failsafe_and_rejoins() {
     assert!(reason.contains("no fresh actuator command"), "{reason}");
     // The new control node publishes commands again.
     let mut after = 0;
-    wait_for("commands from the restarted node", &mut || {
+    wait_for("commands from the restarted node", || {
         let _ = commands.drain(|_| after += 1);
         after > 100
     });
     // Stop the run and read its summary.
-    // SAFETY: kill(2) on our own child.
-    unsafe {
-        libc::kill(run.id() as i32, libc::SIGINT);
-    }
-    let out = run.wait_with_output().unwrap();
-    while let Ok(l) = rx.try_recv() {
-        log.push(l);
-    }
-    let doc: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("summary JSON ({e}): {}", log.join("\n")));
+    let (doc, log) = run.finish().summary_and_stderr();
     assert!(doc["failsafes"].as_u64().unwrap() >= 1, "{doc}");
     assert!(doc["restarts"].as_u64().unwrap() >= 1, "{doc}");
-    assert!(
-        log.iter().any(|l| l.contains("the control node exited")),
-        "{}",
-        log.join("\n")
-    );
+    assert!(log.contains("the control node exited"), "{log}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -298,7 +224,7 @@ fn killed_control_node_trips_failsafe_and_rejoins() {
 fn run_refuses_a_bus_another_controller_commands() {
     use valhil_drivers::can::{BusOptions, CanBus, CanFrame, open_bus};
     let _one = serial();
-    let dir = scratch("busy");
+    let dir = scratch("e2e-busy");
     let bus = own_bus(&dir);
     let mut other = open_bus(&bus, &BusOptions::default()).expect("open the shm bus");
     // esc.RPMCommand (1031) from node 77, a single-frame transfer (tail byte: start, end).
@@ -311,15 +237,15 @@ fn run_refuses_a_bus_another_controller_commands() {
             std::thread::sleep(Duration::from_millis(2));
         }
     });
-    let out = Command::new(valhil_bin())
-        .args(["run", "--no-logger", "--duration", "5", "--bus", &bus])
-        .current_dir(&dir)
-        .output()
-        .expect("spawn valhil run");
+    let out = Run::builder(&dir)
+        .without_json()
+        .args(["--duration", "5"])
+        .bus(&bus)
+        .output();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     sender.join().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "the run started anyway: {stderr}");
+    let stderr = &out.stderr;
+    assert_ne!(out.code, Some(0), "the run started anyway: {stderr}");
     assert!(
         stderr.contains("another controller") && stderr.contains(&bus),
         "{stderr}"

@@ -3,11 +3,9 @@
 //! its own iceoryx2 subscribers, exit codes, the summary JSON). Deadlines are generous and only
 //! bound the waits; no test asserts a time.
 
-use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::Receiver;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -16,74 +14,45 @@ use valhil_drivers::can::{BusOptions, open_bus};
 use valhil_drivers::dronecan::{Decoder, KnownMessage, ReassemblerConfig};
 use valhil_runtime::samples::{ActuatorCommand, Event, LoopHealth, NodeId, PlantTruth, event_code};
 use valhil_runtime::services::{ServiceSet, Stream};
+use valhil_tests::run::{
+    Run, alive, node_pids, pids_of, scratch, serial, signal, unique, wait_for, write_config,
+};
 use valhil_tests::valhil_bin;
 
-/// One HIL run at a time in this file: each is a handful of real-time processes.
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// Generous bound on every wait of these tests.
-const DEADLINE: Duration = Duration::from_secs(90);
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("valhil-sup-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 /// A run of this test: its own prefix, bus and folder.
-struct Run {
-    child: Child,
+struct SupRun {
+    run: Run,
     prefix: String,
     bus: String,
     dir: PathBuf,
     config: PathBuf,
-    stderr: Receiver<String>,
 }
 
-impl Run {
+impl SupRun {
     /// Starts `valhil run --json --no-logger` with `[run]` keys `run_keys` (and the prefix).
-    fn start(name: &str, run_keys: &str) -> Run {
-        let dir = scratch(name);
-        let prefix = format!("sup{name}{}", std::process::id());
-        let bus = format!("shm:sup{name}{}", std::process::id());
-        let config = dir.join("run.toml");
-        std::fs::write(
-            &config,
-            format!(
+    fn start(name: &str, run_keys: &str) -> SupRun {
+        let dir = scratch(&format!("sup-{name}"));
+        let prefix = unique(&format!("sup{name}"));
+        let bus = format!("shm:{prefix}");
+        let config = write_config(
+            &dir,
+            "run.toml",
+            &format!(
                 "[run]\nprefix = \"{prefix}\"\npayload_kg = 0.0\n{run_keys}\n[run.tic]\nports = [\"emulated\"]\n"
             ),
-        )
-        .unwrap();
-        let mut child = Command::new(valhil_bin())
-            .args(["run", "--json", "--no-logger", "--duration", "120", "--bus"])
-            .arg(&bus)
-            .arg("--config")
-            .arg(&config)
-            .current_dir(&dir)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn valhil run");
-        let stderr = child.stderr.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for l in BufReader::new(stderr).lines().map_while(Result::ok) {
-                // Shown with --nocapture, and in the summary's assertions.
-                eprintln!("  | {l}");
-                let _ = tx.send(l);
-            }
-        });
-        Run {
-            child,
+        );
+        let run = Run::builder(&dir)
+            .args(["--duration", "120"])
+            .bus(&bus)
+            .config(&config)
+            .echo_stderr()
+            .spawn();
+        SupRun {
+            run,
             prefix,
             bus,
             dir,
             config,
-            stderr: rx,
         }
     }
 
@@ -97,61 +66,14 @@ impl Run {
 
     /// The pids of the run's node `name` (`valhil node <name> ... --prefix P`).
     fn node_pids(&self, name: &str) -> Vec<i32> {
-        pids_of(&format!(
-            "node {name} --config .* --prefix {}( |$)",
-            self.prefix
-        ))
+        node_pids(name, &self.prefix)
     }
 
     /// SIGINT, then the summary.
-    fn finish(mut self) -> (Value, String) {
-        signal(self.child.id() as i32, libc::SIGINT);
-        let stdout = self.child.stdout.take().unwrap();
-        let out = std::io::read_to_string(stdout).unwrap();
-        let status = self.child.wait().unwrap();
-        let log: Vec<String> = self.stderr.try_iter().collect();
-        let log = log.join("\n");
-        let doc: Value = serde_json::from_str(&out)
-            .unwrap_or_else(|e| panic!("summary JSON ({e}, {status}): {log}"));
+    fn finish(self) -> (Value, String) {
+        let out = self.run.finish().summary_and_stderr();
         std::fs::remove_dir_all(&self.dir).ok();
-        (doc, log)
-    }
-}
-
-fn signal(pid: i32, sig: i32) {
-    // SAFETY: kill(2) on a pid this test found or started.
-    unsafe {
-        libc::kill(pid, sig);
-    }
-}
-
-fn pids_of(pattern: &str) -> Vec<i32> {
-    let out = Command::new("pgrep")
-        .args(["-f", pattern])
-        .output()
-        .expect("pgrep");
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter_map(|l| l.trim().parse().ok())
-        .collect()
-}
-
-/// Whether `pid` is a live process: in /proc and not a zombie.
-fn alive(pid: i32) -> bool {
-    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
-        return false;
-    };
-    let state = stat
-        .rsplit_once(')')
-        .and_then(|(_, rest)| rest.trim_start().chars().next());
-    !matches!(state, Some('Z' | 'X') | None)
-}
-
-fn wait_for(what: &str, mut f: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !f() {
-        assert!(t0.elapsed() < DEADLINE, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(10));
+        out
     }
 }
 
@@ -278,7 +200,7 @@ impl EscWatch {
 #[test]
 fn killed_supervisor_takes_its_nodes_down_with_zero_rotor_commands() {
     let _one = serial();
-    let run = Run::start("kill9", "auto_arm = true\nstop_on_crash = false");
+    let run = SupRun::start("kill9", "auto_arm = true\nstop_on_crash = false");
     let esc = EscWatch::open(&run.bus);
     let services = run.services();
     wait_airborne(&services, 0.5);
@@ -291,10 +213,8 @@ fn killed_supervisor_takes_its_nodes_down_with_zero_rotor_commands() {
         esc.since(0).iter().any(|c| c.iter().any(|&r| r != 0)),
         "the rotors were commanded before the kill"
     );
-    let mut supervisor = run.child;
     let t0 = Instant::now();
-    signal(supervisor.id() as i32, libc::SIGKILL);
-    supervisor.wait().unwrap();
+    run.run.kill9();
     wait_for("every node of the killed supervisor to exit", || {
         nodes.iter().all(|&p| !alive(p))
     });
@@ -330,7 +250,7 @@ fn killed_supervisor_takes_its_nodes_down_with_zero_rotor_commands() {
 #[test]
 fn restarted_plant_keeps_the_tic_boards_reachable_and_flies_on() {
     let _one = serial();
-    let run = Run::start(
+    let run = SupRun::start(
         "plant",
         "auto_arm = false\nrestart = \"on_failure\"\nstop_on_crash = false",
     );
@@ -388,7 +308,7 @@ fn restarted_plant_keeps_the_tic_boards_reachable_and_flies_on() {
 fn stopped_control_node_is_reported_killed_and_restarted() {
     let _one = serial();
     // On the ground (not armed): a stopped controller cannot crash the vehicle and end the run.
-    let run = Run::start("stall", "auto_arm = false\nrestart = \"on_failure\"");
+    let run = SupRun::start("stall", "auto_arm = false\nrestart = \"on_failure\"");
     let services = run.services();
     let mut events = services.subscriber::<Event>(Stream::Events).unwrap();
     let mut commands = services
@@ -429,7 +349,7 @@ fn stopped_control_node_is_reported_killed_and_restarted() {
 #[test]
 fn stopped_control_node_is_reported_without_restart() {
     let _one = serial();
-    let run = Run::start("stallnr", "auto_arm = false\nrestart = \"never\"");
+    let run = SupRun::start("stallnr", "auto_arm = false\nrestart = \"never\"");
     let services = run.services();
     let mut events = services.subscriber::<Event>(Stream::Events).unwrap();
     let mut commands = services
@@ -471,7 +391,7 @@ fn foreign_control_node_cannot_command_the_rotors() {
     let _one = serial();
     // No restart within the test: the foreign node has the command stream to itself. On the
     // ground, not armed: the dead controller cannot crash the vehicle and end the run.
-    let run = Run::start(
+    let run = SupRun::start(
         "foreign",
         "auto_arm = false\nrestart = \"on_failure\"\nrestart_delay_s = 60.0",
     );
@@ -550,27 +470,24 @@ fn foreign_control_node_cannot_command_the_rotors() {
 #[test]
 fn a_node_failing_at_start_stops_the_whole_run() {
     let _one = serial();
-    let dir = scratch("startfail");
-    let prefix = format!("supstartfail{}", std::process::id());
+    let dir = scratch("sup-startfail");
+    let prefix = unique("supstartfail");
     let port = format!("/nonexistent/valhil-tic-{}", std::process::id());
-    let config = dir.join("run.toml");
-    std::fs::write(
-        &config,
-        format!(
+    let config = write_config(
+        &dir,
+        "run.toml",
+        &format!(
             "[run]\nprefix = \"{prefix}\"\nauto_arm = true\nrestart = \"on_failure\"\n[run.tic]\nports = [\"{port}\"]\n"
         ),
-    )
-    .unwrap();
-    let out = Command::new(valhil_bin())
-        .args(["run", "--json", "--duration", "30", "--bus"])
-        .arg(format!("shm:supstartfail{}", std::process::id()))
-        .arg("--config")
-        .arg(&config)
-        .current_dir(&dir)
-        .output()
-        .expect("spawn valhil run");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "the run started: {stderr}");
+    );
+    let out = Run::builder(&dir)
+        .with_logger()
+        .args(["--duration", "30"])
+        .bus(&format!("shm:{prefix}"))
+        .config(&config)
+        .output();
+    let stderr = &out.stderr;
+    assert_ne!(out.code, Some(0), "the run started: {stderr}");
     assert!(
         stderr.contains("actuators node failed at start") && stderr.contains(&port),
         "{stderr}"
