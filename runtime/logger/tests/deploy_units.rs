@@ -8,6 +8,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use valhil_tests::valhil_bin;
+
 fn repo() -> PathBuf {
     // A test binary reused from a shared target dir must read this clone's files.
     std::env::var_os("CARGO_MANIFEST_DIR")
@@ -18,19 +20,6 @@ fn repo() -> PathBuf {
 
 fn logger_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_valhil-logger"))
-}
-
-fn valhil_bin() -> PathBuf {
-    if let Some(p) = std::env::var_os("VALHIL_BIN") {
-        return PathBuf::from(p);
-    }
-    let bin = logger_bin().with_file_name("valhil");
-    assert!(
-        bin.exists(),
-        "{} not found: build it with `cargo build --bin valhil` (cargo test --workspace does) or set VALHIL_BIN",
-        bin.display()
-    );
-    bin
 }
 
 /// The repository file `deploy/README.md` installs as `/etc/valhil/valhil.toml`.

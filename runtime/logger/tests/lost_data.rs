@@ -5,52 +5,18 @@
 //! as partial, not as absent.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
 
-use serde_json::Value;
-
-fn logger_bin() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_valhil-logger"))
-}
-
-fn valhil_bin() -> PathBuf {
-    if let Some(p) = std::env::var_os("VALHIL_BIN") {
-        return PathBuf::from(p);
-    }
-    let bin = logger_bin().with_file_name("valhil");
-    assert!(
-        bin.exists(),
-        "{} not found: build it with `cargo build --bin valhil` (cargo test --workspace does) or set VALHIL_BIN",
-        bin.display()
-    );
-    bin
-}
-
-/// One HIL run at a time.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("valhil-lost-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
+use valhil_tests::run::{Run, pids_of, scratch, serial, signal, unique, wait_for, write_config};
 
 fn config(dir: &Path, prefix: &str) -> PathBuf {
-    let p = dir.join("run.toml");
-    std::fs::write(
-        &p,
-        format!(
+    write_config(
+        dir,
+        "run.toml",
+        &format!(
             "[run]\nprefix = \"{prefix}\"\nauto_arm = true\nsimulated_plant = true\nbus = \"shm:{prefix}\"\n[run.tic]\nports = [\"emulated\"]\n"
         ),
     )
-    .unwrap();
-    p
 }
 
 /// A tmpfs of `size` mounted at `dir`, unmounted on drop.
@@ -83,29 +49,27 @@ impl Drop for Tmpfs {
 fn a_full_disk_is_counted_as_lost_and_leaves_whole_candump_lines() {
     use valhil_drivers::can::candump::read_log;
     let _one = serial();
-    let dir = scratch("full");
-    let prefix = format!("lostfull{}", std::process::id());
+    let dir = scratch("lost-full");
+    let prefix = unique("lostfull");
     let cfg = config(&dir, &prefix);
     let disk = dir.join("disk");
     let tmpfs = Tmpfs::mount(&disk, "192k");
     let rrd = disk.join("run.rrd");
     let candump = disk.join("run.candump");
-    let out = Command::new(valhil_bin())
-        .args(["run", "--json", "--duration", "8", "--config"])
-        .arg(&cfg)
+    let out = Run::builder(&dir)
+        .with_logger()
+        .args(["--duration", "8"])
+        .config(&cfg)
         .arg("--rrd")
         .arg(&rrd)
         .arg("--candump")
         .arg(&candump)
-        .current_dir(&dir)
-        .output()
-        .expect("spawn valhil run");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    let doc: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("summary JSON ({e}); stderr: {stderr}"));
+        .output();
+    let doc = out.summary();
+    let stderr = &out.stderr;
     // Lost data does not fail the run: it flew and ended with a flight's status (0, or a
     // failsafe's 4 when this busy machine starves a loop), never the supervisor's 1 or 2.
-    let code = out.status.code();
+    let code = out.code;
     assert!(
         code.is_some_and(|c| c == 0 || c >= 3),
         "exit {code:?}: {stderr}"
@@ -152,46 +116,30 @@ fn a_full_disk_is_counted_as_lost_and_leaves_whole_candump_lines() {
 #[test]
 fn a_logger_killed_mid_run_leaves_a_partial_recording_named_in_the_summary() {
     let _one = serial();
-    let dir = scratch("kill");
-    let prefix = format!("lostkill{}", std::process::id());
+    let dir = scratch("lost-kill");
+    let prefix = unique("lostkill");
     let cfg = config(&dir, &prefix);
     let rrd = dir.join("run.rrd");
-    let run = Command::new(valhil_bin())
-        .args(["run", "--json", "--duration", "10", "--config"])
-        .arg(&cfg)
+    let run = Run::builder(&dir)
+        .with_logger()
+        .args(["--duration", "10"])
+        .config(&cfg)
         .arg("--rrd")
         .arg(&rrd)
-        .current_dir(&dir)
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(dir.join("run.stderr")).unwrap())
-        .spawn()
-        .expect("spawn valhil run");
+        .spawn();
     // The logger is up and has put something in the file (its header and a first flush).
-    let deadline = Instant::now() + Duration::from_secs(90);
-    let logger_pid = loop {
-        assert!(Instant::now() < deadline, "no logger with a file");
-        let out = Command::new("pgrep")
-            .args(["-f", &format!("valhil-logger --prefix {prefix}")])
-            .output()
-            .unwrap();
-        let pid = String::from_utf8_lossy(&out.stdout)
-            .lines()
-            .find_map(|l| l.trim().parse::<i32>().ok());
-        if let Some(pid) = pid
-            && std::fs::metadata(&rrd).is_ok_and(|m| m.len() > 4096)
-        {
-            break pid;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    // SAFETY: kill(2) on the logger of this test's run.
-    unsafe {
-        libc::kill(logger_pid, libc::SIGKILL);
-    }
-    let out = run.wait_with_output().unwrap();
-    let stderr = std::fs::read_to_string(dir.join("run.stderr")).unwrap_or_default();
-    let doc: Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("summary JSON ({e}); stderr: {stderr}"));
+    let mut logger_pid = None;
+    wait_for("a logger with a file", || {
+        logger_pid = pids_of(&format!("valhil-logger --prefix {prefix}"))
+            .first()
+            .copied()
+            .filter(|_| std::fs::metadata(&rrd).is_ok_and(|m| m.len() > 4096));
+        logger_pid.is_some()
+    });
+    signal(logger_pid.unwrap(), libc::SIGKILL);
+    let out = run.wait();
+    let doc = out.summary();
+    let stderr = &out.stderr;
     assert_eq!(doc["rrd"], rrd.to_str().unwrap(), "named, not null: {doc}");
     assert_eq!(doc["rrd_status"], "partial", "{doc}");
     assert!(

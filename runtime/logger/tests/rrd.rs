@@ -5,7 +5,6 @@
 //! Needs the rerun-sdk 0.36.3 CLI: `$VALHIL_RERUN`, or `rerun` next to `$VALHIL_PYTHON`
 //! (tests/run.sh installs tests/requirements.txt into that venv).
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc::Receiver;
@@ -16,13 +15,7 @@ use valhil_runtime::samples::{
     Event, EventLevel, NodeId, PlantTruth, Sample, StateEstimate, event_code,
 };
 use valhil_runtime::services::{ServiceSet, Stream};
-
-/// One run at a time: each is a handful of real-time processes on a small machine.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
+use valhil_tests::run::{lines_of, scratch, serial, valhil};
 
 const INSTALL: &str = "python3 -m venv /tmp/rr && /tmp/rr/bin/pip install rerun-sdk==0.36.3, then set VALHIL_RERUN=/tmp/rr/bin/rerun (tests/run.sh does this for its venv)";
 
@@ -62,37 +55,13 @@ fn logger_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_valhil-logger"))
 }
 
-fn valhil_bin() -> PathBuf {
-    if let Some(p) = std::env::var_os("VALHIL_BIN") {
-        return PathBuf::from(p);
-    }
-    let bin = logger_bin().with_file_name("valhil");
-    assert!(
-        bin.exists(),
-        "{} not found: build it with `cargo build --bin valhil` (cargo test --workspace does) or set VALHIL_BIN",
-        bin.display()
-    );
-    bin
-}
-
 /// Runs `valhil args` in `dir`, which must succeed and print one JSON document on stdout.
 fn valhil_json(args: &[&str], dir: &Path) -> Value {
-    let out = Command::new(valhil_bin())
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .unwrap_or_else(|e| panic!("spawn valhil {args:?}: {e}"));
+    let out = valhil(args, dir);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "valhil {args:?} failed: {stderr}");
     serde_json::from_slice(&out.stdout)
         .unwrap_or_else(|e| panic!("one JSON document on stdout ({e}); stderr: {stderr}"))
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("valhil-logger-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
 }
 
 fn rerun(cli: &Path, args: &[&str], rrd: &Path) -> Output {
@@ -163,15 +132,7 @@ fn spawn_logger(prefix: &str, rrd: &Path, extra: &[&str]) -> LoggerProc {
         .stdout(Stdio::piped())
         .spawn()
         .expect("spawn valhil-logger");
-    let stdout = child.stdout.take().expect("stdout");
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for l in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(l).is_err() {
-                break;
-            }
-        }
-    });
+    let rx = lines_of(child.stdout.take().expect("stdout"), false);
     let first = rx.recv_timeout(Duration::from_secs(60));
     assert_eq!(first.as_deref(), Ok("ready"), "the logger reports ready");
     LoggerProc { child, lines: rx }
@@ -215,7 +176,7 @@ fn stream_count(report: &Value, stream: &str) -> (u64, u64) {
 fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     let _one = serial();
     let cli = rerun_cli();
-    let dir = scratch("exact");
+    let dir = scratch("logger-exact");
     let prefix = format!("logexact{}", std::process::id());
     let rrd = dir.join("exact.rrd");
     let logger = spawn_logger(&prefix, &rrd, &[]);
@@ -304,7 +265,7 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
 fn killed_logger_leaves_a_readable_rrd() {
     let _one = serial();
     let cli = rerun_cli();
-    let dir = scratch("kill");
+    let dir = scratch("logger-kill");
     let prefix = format!("logkill{}", std::process::id());
     let rrd = dir.join("killed.rrd");
     let logger = spawn_logger(&prefix, &rrd, &["--progress"]);
@@ -358,7 +319,7 @@ fn killed_logger_leaves_a_readable_rrd() {
 fn valhil_run_records_every_stream() {
     let _one = serial();
     let cli = rerun_cli();
-    let dir = scratch("run");
+    let dir = scratch("logger-run");
     let rrd = dir.join("run.rrd");
     let bus = format!("shm:logrun{}", std::process::id());
     let rrd_arg = rrd.to_str().expect("a UTF-8 scratch path");
@@ -454,7 +415,7 @@ fn valhil_run_records_every_stream() {
 fn experiment_recording_holds_both_airframes() {
     let _one = serial();
     let cli = rerun_cli();
-    let dir = scratch("experiment");
+    let dir = scratch("logger-experiment");
     let rrd = dir.join("tracking.rrd");
     let rrd_arg = rrd.to_str().expect("a UTF-8 scratch path");
     let doc = valhil_json(
@@ -535,7 +496,7 @@ fn experiment_recording_holds_both_airframes() {
 #[test]
 fn bench_logger_same_run_alternates_the_logger_in_one_run() {
     let _one = serial();
-    let dir = scratch("bench");
+    let dir = scratch("logger-bench");
     let r = valhil_json(
         &[
             "bench",

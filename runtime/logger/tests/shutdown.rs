@@ -2,7 +2,6 @@
 //! viewer that is not there (a closed port on 127.0.0.1). The deadline is generous (30 s);
 //! each test prints the time it measured (`--nocapture` shows it).
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::Receiver;
@@ -11,34 +10,13 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 use valhil_runtime::samples::{PlantTruth, StateEstimate};
 use valhil_runtime::services::{ServiceSet, Stream};
-
-/// One logger at a time.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+use valhil_tests::run::{lines_of, scratch, serial};
 
 /// The logger must be gone, report printed, within this of SIGTERM (the bug: over 90 s).
 const EXIT_DEADLINE: Duration = Duration::from_secs(30);
 
 fn logger_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_valhil-logger"))
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("valhil-logstop-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
-
-fn lines_of<R: std::io::Read + Send + 'static>(r: R) -> Receiver<String> {
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for l in BufReader::new(r).lines().map_while(Result::ok) {
-            if tx.send(l).is_err() {
-                break;
-            }
-        }
-    });
-    rx
 }
 
 struct Logger {
@@ -56,8 +34,8 @@ fn spawn_logger(prefix: &str, rrd: &Path, extra: &[&str]) -> Logger {
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn valhil-logger");
-    let stdout = lines_of(child.stdout.take().expect("stdout"));
-    let stderr = lines_of(child.stderr.take().expect("stderr"));
+    let stdout = lines_of(child.stdout.take().expect("stdout"), false);
+    let stderr = lines_of(child.stderr.take().expect("stderr"), false);
     let first = stdout.recv_timeout(Duration::from_secs(60));
     assert_eq!(first.as_deref(), Ok("ready"), "the logger reports ready");
     Logger {
@@ -142,8 +120,8 @@ fn stop(mut l: Logger) -> (Value, Vec<String>, Duration) {
 
 #[test]
 fn alone_it_stops_on_sigterm_with_its_report() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("alone");
+    let _one = serial();
+    let dir = scratch("logstop-alone");
     let prefix = format!("logalone{}", std::process::id());
     let rrd = dir.join("alone.rrd");
     let logger = spawn_logger(&prefix, &rrd, &[]);
@@ -160,8 +138,8 @@ fn alone_it_stops_on_sigterm_with_its_report() {
 
 #[test]
 fn an_unreachable_viewer_costs_a_warning_not_the_shutdown() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch("noviewer");
+    let _one = serial();
+    let dir = scratch("logstop-noviewer");
     let prefix = format!("lognoview{}", std::process::id());
     let rrd = dir.join("noviewer.rrd");
     // A port on 127.0.0.1 that nothing listens on: bound, then closed.

@@ -1,23 +1,10 @@
 //! `valhil bench soak`, flown briefly: the report has every field, for every node and the
 //! logger (no figure is asserted: it is a benchmark).
 
-use std::path::PathBuf;
 use std::process::Command;
 
 use serde_json::Value;
-
-fn valhil_bin() -> PathBuf {
-    if let Some(p) = std::env::var_os("VALHIL_BIN") {
-        return PathBuf::from(p);
-    }
-    let bin = PathBuf::from(env!("CARGO_BIN_EXE_valhil-logger")).with_file_name("valhil");
-    assert!(
-        bin.exists(),
-        "{} not found: build it with `cargo build --bin valhil` (cargo test --workspace does) or set VALHIL_BIN",
-        bin.display()
-    );
-    bin
-}
+use valhil_tests::valhil_bin;
 
 #[test]
 fn a_short_soak_reports_every_field() {
