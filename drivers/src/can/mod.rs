@@ -16,8 +16,8 @@
 //! holds the knobs (service prefix, queue sizes). The shm bus is the default on machines whose
 //! kernel has no SocketCAN (`CONFIG_CAN` unset).
 //!
-//! [`candump`] reads and writes candump log lines, [`bench`](mod@bench) measures the shm bus latency
-//! and [`bench_codec`](mod@bench_codec) the DroneCAN encode + decode time of the ESC messages.
+//! [`candump`] reads and writes candump log lines. The benchmarks of the bus and the codec
+//! (`valhil bench can`) live in `valhil-bench` (`valhil_bench::can`).
 //!
 //! # Testing against vcan
 //!
@@ -40,8 +40,6 @@ use std::time::Duration;
 
 use iceoryx2::prelude::ZeroCopySend;
 
-pub mod bench;
-pub mod bench_codec;
 pub mod candump;
 pub mod loopback;
 pub mod shm;

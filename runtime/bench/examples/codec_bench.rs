@@ -2,13 +2,13 @@
 //! sensor traffic at the default rates.
 //!
 //! ```text
-//! cargo run --release -p valhil-drivers --example codec_bench [iterations]
+//! cargo run --release -p valhil-bench --example codec_bench [iterations]
 //! ```
 
 use std::process::ExitCode;
 
+use valhil_bench::can::codec::{DEFAULT_ITERATIONS, bench_codec};
 use valhil_drivers::bus_load::esc_bus_load;
-use valhil_drivers::can::bench_codec::{DEFAULT_ITERATIONS, bench_codec};
 use valhil_drivers::emulated::escs::EmulatedEscConfig;
 use valhil_drivers::emulated::sensors::{EmulatedSensorConfig, bus_load};
 use valhil_drivers::esc::{CommandKind, EscDriverConfig};

@@ -9,7 +9,9 @@
 //! - [`logger`]: `valhil bench logger`, what recording costs the loops.
 //! - [`jitter`]: the loop's wake jitter against a bare `clock_nanosleep` loop.
 //! - [`soak`]: `valhil bench soak`, a long run watched for memory growth and losses.
+//! - [`can`]: `valhil bench can`, the shm CAN bus's latency and the DroneCAN codec's cost.
 
+pub mod can;
 pub mod ipc;
 pub mod jitter;
 pub mod logger;

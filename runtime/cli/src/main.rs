@@ -316,15 +316,13 @@ fn emulate_esc(bus_spec: &str, layout: EscLayoutArg) -> Result<()> {
 }
 
 fn bench_can(common: &Common, rounds: usize) -> Result<()> {
-    use valhil_drivers::can::bench::{BenchConfig, shm_one_way_latency};
+    use valhil_bench::can::{BenchConfig, shm_one_way_latency};
     let exe = std::env::current_exe().context("finding this program's path")?;
     let cfg = BenchConfig {
         rounds,
         ..BenchConfig::default()
     };
-    let codec = valhil_drivers::can::bench_codec::bench_codec(
-        valhil_drivers::can::bench_codec::DEFAULT_ITERATIONS,
-    );
+    let codec = valhil_bench::can::bench_codec(valhil_bench::can::DEFAULT_ITERATIONS);
     let sensors = valhil_drivers::emulated::sensors::bus_load(&Default::default());
     let escs = valhil_drivers::bus_load::esc_bus_load(&Default::default(), &Default::default());
     let latency = shm_one_way_latency(std::process::Command::new(exe), &cfg)
@@ -376,7 +374,7 @@ fn main() -> Result<()> {
     // (IOX2_LOG_LEVEL still overrides).
     valhil_core::ipc::services::quiet_iceoryx2();
     // `valhil bench can` re-runs this binary as its peer process.
-    if let Some(r) = valhil_drivers::can::bench::serve_peer_if_requested() {
+    if let Some(r) = valhil_bench::can::serve_peer_if_requested() {
         return r.context("bench peer");
     }
     // `valhil bench ipc` too.

@@ -3,21 +3,21 @@
 //! [`Decoder`] (reassembly, transfer CRC for multi-frame transfers, DSDL decoding).
 //!
 //! ```
-//! use valhil_drivers::can::bench_codec::bench_codec;
+//! use valhil_bench::can::codec::bench_codec;
 //! let r = bench_codec(1000);
 //! assert_eq!(r.iterations, 1000);
 //! assert!(r.raw_command_ns_per_op > 0.0);
 //! println!("{r}");
 //! ```
 //!
-//! Build with `--release` for meaningful numbers (the dev profile optimises this crate at
+//! Build with `--release` for meaningful numbers (the dev profile optimises our crates at
 //! level 1 only).
 
 use std::fmt;
 use std::hint::black_box;
 use std::time::Instant;
 
-use crate::dronecan::{
+use valhil_drivers::dronecan::{
     Decoder, EscStatus, KnownMessage, Message, NodeId, Priority, RawCommand, ReassemblerConfig,
     RpmCommand, TransferIdCounter, encode_message,
 };

@@ -17,7 +17,7 @@
 //!
 //! ```no_run
 //! use std::process::Command;
-//! use valhil_drivers::can::bench;
+//! use valhil_bench::can::latency as bench;
 //!
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
 //! if let Some(result) = bench::serve_peer_if_requested() {
@@ -43,8 +43,8 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
-use super::shm::{ShmBus, ShmSample, service_name};
-use super::{BusOptions, CanBus, CanError, CanFrame, monotonic_ns};
+use valhil_drivers::can::shm::{ShmBus, ShmSample, service_name};
+use valhil_drivers::can::{BusOptions, CanBus, CanError, CanFrame, EXTENDED_ID_MAX, monotonic_ns};
 
 /// Environment variable that turns a process into the bench peer; its value is the service
 /// prefix to use.
@@ -102,7 +102,7 @@ impl LatencyStats {
     /// Statistics of `samples` (nearest-rank percentiles); `None` when empty.
     ///
     /// ```
-    /// use valhil_drivers::can::bench::LatencyStats;
+    /// use valhil_bench::can::latency::LatencyStats;
     /// let s = LatencyStats::from_samples((1..=100).collect()).unwrap();
     /// assert_eq!((s.min_ns, s.median_ns, s.p90_ns, s.p99_ns, s.max_ns), (1, 50, 90, 99, 100));
     /// assert!(LatencyStats::from_samples(Vec::new()).is_none());
@@ -291,7 +291,7 @@ fn spin_recv(bus: &mut ShmBus, timeout: Duration) -> Result<Option<CanFrame>, Ca
 
 fn seq_frame(id: u32, seq: u64) -> CanFrame {
     // Identifiers used here are all within 29 bits.
-    CanFrame::new(id & super::EXTENDED_ID_MAX, &seq.to_le_bytes()).unwrap_or_default()
+    CanFrame::new(id & EXTENDED_ID_MAX, &seq.to_le_bytes()).unwrap_or_default()
 }
 
 fn frame_seq(f: &CanFrame) -> Option<u64> {
