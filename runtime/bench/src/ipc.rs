@@ -68,6 +68,7 @@ use valhil_core::ipc::services::{
     Flavour, SamplePublisher, SampleSubscriber, ServiceError, ServiceSet, Stream, domain_config,
     service_name,
 };
+use valhil_core::stats::Summary;
 
 /// Environment variable that turns a process into the bench peer (its value is the peer's
 /// instructions, JSON).
@@ -164,7 +165,7 @@ pub struct SeriesStats {
 }
 
 impl SeriesStats {
-    /// Statistics of `samples`; `None` when empty.
+    /// Statistics of `samples` ([`Summary::of`]); `None` when empty.
     ///
     /// ```
     /// use valhil_bench::ipc::{SeriesStats, Transport};
@@ -172,19 +173,14 @@ impl SeriesStats {
     /// assert_eq!((s.min_ns, s.median_ns, s.p99_ns, s.max_ns), (1, 50, 99, 100));
     /// ```
     pub fn from_samples(transport: Transport, mut samples: Vec<u64>) -> Option<Self> {
-        if samples.is_empty() {
-            return None;
-        }
-        samples.sort_unstable();
-        let n = samples.len();
-        let rank = |p: usize| samples[(n * p).div_ceil(100).clamp(1, n) - 1];
+        let s = Summary::of(&mut samples)?;
         Some(Self {
             transport,
-            samples: n,
-            min_ns: samples[0],
-            median_ns: rank(50),
-            p99_ns: rank(99),
-            max_ns: samples[n - 1],
+            samples: s.samples,
+            min_ns: s.min,
+            median_ns: s.median,
+            p99_ns: s.p99,
+            max_ns: s.max,
         })
     }
 }

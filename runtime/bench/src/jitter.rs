@@ -32,8 +32,9 @@ use serde::Serialize;
 
 use valhil_core::rtloop::{
     BuildError, FixedRateLoop, LoopError, LoopHealth, RtApplied, RtConfig, RtError,
-    monotonic_now_ns, nearest_rank, summarize,
+    monotonic_now_ns,
 };
+use valhil_core::stats::{lower_median_f64, percentile, summarize};
 
 /// How to run [`bench_loop`] beyond rate and duration.
 #[derive(Debug, Clone, PartialEq)]
@@ -222,11 +223,11 @@ fn block_trend(jitter: &[i64]) -> Option<f64> {
     if q == 0 {
         return None;
     }
+    // Lower middle (nearest rank), as elsewhere.
     let med = |xs: &[i64]| {
         let mut v = xs.to_vec();
         v.sort_unstable();
-        // Lower middle (nearest rank), as elsewhere.
-        v[(v.len() - 1) / 2] as f64
+        percentile(&v, 50).unwrap_or_default() as f64
     };
     Some((med(&jitter[n - q..]) - med(&jitter[..q])) / (n - q) as f64)
 }
@@ -244,8 +245,7 @@ fn figures(
         .chunks(block_ticks.max(1))
         .filter_map(block_trend)
         .collect();
-    trends.sort_by(f64::total_cmp);
-    let trend = trends.get((trends.len().max(1) - 1) / 2).copied();
+    let trend = lower_median_f64(&mut trends);
     let trend_rate_hz = trend.map_or(0.0, |d| 1e9 / (period_ns as f64 + d));
     let [min_ns, median_ns, p99_ns, max_ns] = summarize(jitter);
     let intervals: u64 = spans.iter().map(|s| s.intervals).sum();
@@ -339,7 +339,7 @@ pub fn bench_loop(
             let p99_of = |xs: &[i64]| {
                 let mut v = xs.to_vec();
                 v.sort_unstable();
-                nearest_rank(&v, 0.99).unwrap_or(0) as f64
+                percentile(&v, 99).unwrap_or(0) as f64
             };
             let mut pair_ratios: Vec<f64> = vj
                 .chunks(block)
@@ -347,11 +347,7 @@ pub fn bench_loop(
                 .map(|(v, b)| p99_of(v) / p99_of(b))
                 .filter(|r| r.is_finite())
                 .collect();
-            pair_ratios.sort_by(f64::total_cmp);
-            let p99_ratio_paired_median = pair_ratios
-                .get((pair_ratios.len().max(1) - 1) / 2)
-                .copied()
-                .unwrap_or(f64::NAN);
+            let p99_ratio_paired_median = lower_median_f64(&mut pair_ratios).unwrap_or(f64::NAN);
             let valhil = figures(rate_hz, period_ns, block, &mut vj, &vspans, vmiss);
             let bare = figures(rate_hz, period_ns, block, &mut bj, &bspans, bmiss);
             Ok(LoopBenchReport {

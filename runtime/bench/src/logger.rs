@@ -30,6 +30,8 @@ use std::process::Command;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
+use valhil_core::stats::median_of_finite;
+
 /// One run's figures.
 #[derive(Debug, Clone, Serialize)]
 pub struct LoggerRun {
@@ -68,20 +70,6 @@ pub struct LoggerBench {
     pub median_ratio: f64,
     /// The loops' `SCHED_FIFO` priority in every run (`None`: the normal scheduler).
     pub sched_fifo_priority: Option<u8>,
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
 }
 
 fn one_run(
@@ -232,7 +220,7 @@ pub fn bench_logger(
     }
     Ok(LoggerBench {
         duration_s,
-        median_ratio: median(&pair_ratios),
+        median_ratio: median_of_finite(&pair_ratios),
         runs,
         pair_ratios,
         sched_fifo_priority: fifo,
@@ -513,7 +501,7 @@ pub fn bench_logger_same_run(
         let phase = SameRunPhase {
             logger: logger_on,
             windows: p99s.len(),
-            control_jitter_p99_us: median(&p99s),
+            control_jitter_p99_us: median_of_finite(&p99s),
             misses: misses_after.saturating_sub(misses_before),
         };
         eprintln!(
@@ -547,12 +535,12 @@ pub fn bench_logger_same_run(
             .filter(|(p, _)| p.logger == logger)
             .flat_map(|(_, w)| w.iter().copied())
             .collect();
-        median(&all)
+        median_of_finite(&all)
     };
     Ok(SameRunBench {
         phase_s,
         window_s: window_ns as f64 / 1e9,
-        median_ratio: median(&pair_ratios),
+        median_ratio: median_of_finite(&pair_ratios),
         pooled_ratio: pooled(true) / pooled(false),
         pair_ratios,
         phases: out.into_iter().map(|(p, _)| p).collect(),
@@ -606,7 +594,7 @@ impl SameRunBench {
 
 #[cfg(test)]
 mod tests {
-    use super::{fifo_config, median, same_run_config};
+    use super::{fifo_config, same_run_config};
 
     #[test]
     fn same_run_config_has_its_own_bus_and_a_long_hold() {
@@ -645,13 +633,5 @@ mod tests {
             let e = fifo_config(bad).unwrap_err().to_string();
             assert!(e.contains("--fifo") && e.contains("1 to 99"), "{e}");
         }
-    }
-
-    #[test]
-    fn median_of_odd_even_and_nan() {
-        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
-        assert_eq!(median(&[f64::NAN, 1.0]), 1.0);
-        assert!(median(&[]).is_nan());
     }
 }

@@ -13,11 +13,14 @@
 //!   commands, the CAN log, the bus lock and the `--check` dry run.
 //! - [`supervision`]: nodes stop with their supervisor; only its control node commands.
 //! - [`metrics`]: the tracking metrics and verdict shared with the lab.
+//! - [`stats`]: nearest-rank percentiles and series summaries, shared by the loop's health and
+//!   every benchmark.
 
 pub mod config;
 pub mod ipc;
 pub mod metrics;
 pub mod nodes;
 pub mod rtloop;
+pub mod stats;
 pub mod supervision;
 pub mod supervisor;

@@ -43,6 +43,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
+use valhil_core::stats::Summary;
 use valhil_drivers::can::shm::{ShmBus, ShmSample, service_name};
 use valhil_drivers::can::{BusOptions, CanBus, CanError, CanFrame, EXTENDED_ID_MAX, monotonic_ns};
 
@@ -99,7 +100,7 @@ pub struct LatencyStats {
 }
 
 impl LatencyStats {
-    /// Statistics of `samples` (nearest-rank percentiles); `None` when empty.
+    /// Statistics of `samples` (nearest-rank percentiles, [`Summary::of`]); `None` when empty.
     ///
     /// ```
     /// use valhil_bench::can::latency::LatencyStats;
@@ -108,19 +109,14 @@ impl LatencyStats {
     /// assert!(LatencyStats::from_samples(Vec::new()).is_none());
     /// ```
     pub fn from_samples(mut samples: Vec<u64>) -> Option<Self> {
-        if samples.is_empty() {
-            return None;
-        }
-        samples.sort_unstable();
-        let n = samples.len();
-        let rank = |p: usize| samples[(n * p).div_ceil(100).clamp(1, n) - 1];
+        let s = Summary::of(&mut samples)?;
         Some(Self {
-            samples: n,
-            min_ns: samples[0],
-            median_ns: rank(50),
-            p90_ns: rank(90),
-            p99_ns: rank(99),
-            max_ns: samples[n - 1],
+            samples: s.samples,
+            min_ns: s.min,
+            median_ns: s.median,
+            p90_ns: s.p90,
+            p99_ns: s.p99,
+            max_ns: s.max,
         })
     }
 }

@@ -42,12 +42,14 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+/// Re-exported from [`crate::stats`], where the order statistics live.
+pub use crate::stats::{nearest_rank, summarize};
 pub use clock::{Clock, MonotonicClock, monotonic_now_ns, monotonic_sleep_until};
 pub use rt::{
     KernelRt, RtApplied, RtConfig, RtError, RtFailure, RtFailureKind, RtStep, cpus_of_mask,
     current_affinity, current_scheduler, current_timer_slack_ns, sched_policy_name,
 };
-pub use stats::{LoopHealth, LoopStats, nearest_rank, summarize};
+pub use stats::{LoopHealth, LoopStats};
 
 /// What the loop does when a tick's execution ends after the next tick's deadline.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

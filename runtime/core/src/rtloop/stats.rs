@@ -1,7 +1,10 @@
 //! Loop statistics: wake jitter and execution time over a sliding window of the last N ticks
 //! (fixed-size rings allocated once), totals since the start, and the [`LoopHealth`] sample.
+//! The order statistics come from [`crate::stats`].
 
 use serde::Serialize;
+
+use crate::stats::summarize;
 
 /// The loop's health: plain numbers only (`#[repr(C)]`), so the runtime can publish it as a
 /// sample as it is.
@@ -51,33 +54,6 @@ pub struct LoopHealth {
     pub ticks: u64,
     /// Ticks in the window the percentiles are taken over.
     pub window: u64,
-}
-
-/// The `q`-quantile (0 <= q <= 1) of ascending `sorted` by nearest rank: the value at 1-based
-/// rank `max(1, ceil(q * n))` (so q = 0 is the smallest). `None` when empty.
-///
-/// ```
-/// use valhil_core::rtloop::nearest_rank;
-/// let v: Vec<i64> = (1..=100).collect();
-/// assert_eq!(nearest_rank(&v, 0.5), Some(50));
-/// assert_eq!(nearest_rank(&v, 0.99), Some(99));
-/// assert_eq!(nearest_rank(&v, 1.0), Some(100));
-/// ```
-pub fn nearest_rank<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
-    let n = sorted.len();
-    if n == 0 {
-        return None;
-    }
-    // ceil(q * n), less a hair so that e.g. 0.99 * 100 lands on rank 99 despite rounding.
-    let rank = ((q * n as f64) - 1e-9).ceil().max(1.0) as usize;
-    Some(sorted[rank.clamp(1, n) - 1])
-}
-
-/// Min, median, p99 and max of `values`, sorted in place (nearest rank). Zeros when empty.
-pub fn summarize<T: Copy + Ord + Default>(values: &mut [T]) -> [T; 4] {
-    values.sort_unstable();
-    let q = |x| nearest_rank(values, x).unwrap_or_default();
-    [q(0.0), q(0.5), q(0.99), q(1.0)]
 }
 
 /// Rings of the last `capacity` jitter and execution samples, and the counters since start.
