@@ -96,74 +96,9 @@ pub const MAX_STEP_SAMPLES: f64 = 1e7;
 /// Most masses one `payload-sweep` may fly.
 pub const MAX_SWEEP_MASSES: usize = 10_000;
 
-/// A clap value parser for a number within `lo..=hi` (`unit` for the message): anything
-/// else, NaN and infinities included, is refused naming the value and the range.
-///
-/// ```
-/// let p = valhil_lab::command::f64_in(0.1, 600.0, "s");
-/// assert_eq!(p("20").unwrap(), 20.0);
-/// assert!(p("1e300").unwrap_err().contains("outside [0.1, 600] s"));
-/// assert!(p("NaN").is_err());
-/// ```
-pub fn f64_in(
-    lo: f64,
-    hi: f64,
-    unit: &'static str,
-) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
-    move |s: &str| {
-        let v: f64 = s
-            .trim()
-            .parse()
-            .map_err(|e| format!("`{s}` is not a number: {e}"))?;
-        if v >= lo && v <= hi {
-            Ok(v)
-        } else {
-            Err(format!("{s} is outside [{lo}, {hi}] {unit}"))
-        }
-    }
-}
-
-/// A clap value parser for a whole number within `lo..=hi`.
-///
-/// ```
-/// let p = valhil_lab::command::usize_in(1, 1024);
-/// assert_eq!(p("4").unwrap(), 4);
-/// assert!(p("0").unwrap_err().contains("outside [1, 1024]"));
-/// ```
-pub fn usize_in(
-    lo: usize,
-    hi: usize,
-) -> impl Fn(&str) -> Result<usize, String> + Clone + Send + Sync + 'static {
-    move |s: &str| {
-        let v: usize = s
-            .trim()
-            .parse()
-            .map_err(|e| format!("`{s}` is not a whole number: {e}"))?;
-        if (lo..=hi).contains(&v) {
-            Ok(v)
-        } else {
-            Err(format!("{s} is outside [{lo}, {hi}]"))
-        }
-    }
-}
-
-/// A clap value parser for a whole number within `lo..=hi` (u64).
-pub fn u64_in(
-    lo: u64,
-    hi: u64,
-) -> impl Fn(&str) -> Result<u64, String> + Clone + Send + Sync + 'static {
-    move |s: &str| {
-        let v: u64 = s
-            .trim()
-            .parse()
-            .map_err(|e| format!("`{s}` is not a whole number: {e}"))?;
-        if (lo..=hi).contains(&v) {
-            Ok(v)
-        } else {
-            Err(format!("{s} is outside [{lo}, {hi}]"))
-        }
-    }
-}
+/// The range-checking clap value parsers (one generic parser, `value_in`, in
+/// `valhil_core::config::bounds`), re-exported for the commands' argument types.
+pub use valhil_core::config::bounds::{f64_in, u64_in, usize_in};
 
 /// Reads the config file, or the defaults when none is given.
 pub fn load_config(path: &Option<PathBuf>) -> Result<Config> {

@@ -19,7 +19,12 @@
 //! is what the ranges and the checks across keys guarantee for a config that loaded (a
 //! proptest feeds random values to every key to show it): every duration it implies is finite,
 //! non-negative and at most [`MAX_DURATION_S`], and every allocation sized from it is bounded.
+//!
+//! The command line's numbers have ranges too: [`value_in`] (and its typed forms [`f64_in`],
+//! [`usize_in`], [`u64_in`]) is the clap value parser that refuses a value outside one.
 
+use std::fmt::Display;
+use std::str::FromStr;
 use std::time::Duration;
 
 use crate::config::Config;
@@ -270,6 +275,107 @@ impl Range {
     pub fn contains(&self, v: f64) -> bool {
         v >= self.lo && v <= self.hi
     }
+}
+
+/// A number type a command-line option can take through [`value_in`]: parsed by [`FromStr`],
+/// compared by [`PartialOrd`] (so NaN is never within a range) and shown by [`Display`].
+pub trait OptionNumber:
+    FromStr<Err: Display> + PartialOrd + Display + Copy + Send + Sync + 'static
+{
+    /// What a value that does not parse is not, in the error: `a number`, `a whole number`.
+    const KIND: &'static str;
+}
+
+impl OptionNumber for f64 {
+    const KIND: &'static str = "a number";
+}
+
+impl OptionNumber for usize {
+    const KIND: &'static str = "a whole number";
+}
+
+impl OptionNumber for u64 {
+    const KIND: &'static str = "a whole number";
+}
+
+/// A clap value parser for a number within `lo..=hi`: anything else (for `f64`, NaN and
+/// infinities outside the range included) is refused naming the value and the range, with
+/// `unit` after the range unless it is empty. The command line's ranges use it, through
+/// [`f64_in`], [`usize_in`] and [`u64_in`], which fix the type for clap.
+///
+/// ```
+/// use valhil_core::config::bounds::value_in;
+/// let p = value_in(1_u64, 10, "");
+/// assert_eq!(p(" 4 ").unwrap(), 4);
+/// assert_eq!(p("11").unwrap_err(), "11 is outside [1, 10]");
+/// assert!(p("x").unwrap_err().starts_with("`x` is not a whole number: "));
+/// let p = value_in(0.5_f64, 2.0, "m");
+/// assert_eq!(p("3").unwrap_err(), "3 is outside [0.5, 2] m");
+/// ```
+pub fn value_in<T: OptionNumber>(
+    lo: T,
+    hi: T,
+    unit: &'static str,
+) -> impl Fn(&str) -> Result<T, String> + Clone + Send + Sync + 'static {
+    move |s: &str| {
+        let v: T = s
+            .trim()
+            .parse()
+            .map_err(|e| format!("`{s}` is not {}: {e}", T::KIND))?;
+        if v >= lo && v <= hi {
+            Ok(v)
+        } else if unit.is_empty() {
+            Err(format!("{s} is outside [{lo}, {hi}]"))
+        } else {
+            Err(format!("{s} is outside [{lo}, {hi}] {unit}"))
+        }
+    }
+}
+
+/// A clap value parser for a number within `lo..=hi` (`unit` for the message): anything
+/// else, NaN and infinities included, is refused naming the value and the range
+/// ([`value_in`] for `f64`).
+///
+/// ```
+/// let p = valhil_core::config::bounds::f64_in(0.1, 600.0, "s");
+/// assert_eq!(p("20").unwrap(), 20.0);
+/// assert!(p("1e300").unwrap_err().contains("outside [0.1, 600] s"));
+/// assert!(p("NaN").is_err());
+/// ```
+pub fn f64_in(
+    lo: f64,
+    hi: f64,
+    unit: &'static str,
+) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    value_in(lo, hi, unit)
+}
+
+/// A clap value parser for a whole number within `lo..=hi` ([`value_in`] for `usize`).
+///
+/// ```
+/// let p = valhil_core::config::bounds::usize_in(1, 1024);
+/// assert_eq!(p("4").unwrap(), 4);
+/// assert!(p("0").unwrap_err().contains("outside [1, 1024]"));
+/// ```
+pub fn usize_in(
+    lo: usize,
+    hi: usize,
+) -> impl Fn(&str) -> Result<usize, String> + Clone + Send + Sync + 'static {
+    value_in(lo, hi, "")
+}
+
+/// A clap value parser for a whole number within `lo..=hi` ([`value_in`] for `u64`).
+///
+/// ```
+/// let p = valhil_core::config::bounds::u64_in(1, 10_000_000_000);
+/// assert_eq!(p("2000000").unwrap(), 2_000_000);
+/// assert!(p("-1").unwrap_err().contains("is not a whole number"));
+/// ```
+pub fn u64_in(
+    lo: u64,
+    hi: u64,
+) -> impl Fn(&str) -> Result<u64, String> + Clone + Send + Sync + 'static {
+    value_in(lo, hi, "")
 }
 
 /// Every numeric value of `cfg` with its key path (`a.b`, `a.b[2]`, `a.b[1][0]`).
