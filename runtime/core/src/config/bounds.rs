@@ -379,36 +379,31 @@ pub fn check_bounded(cfg: &Config) -> Result<(), String> {
     ] {
         duration(k, ms / 1000.0)?;
     }
-    for (k, hz) in [
-        ("run.rates.plant_hz", run.rates.plant_hz),
-        ("run.rates.sensors_hz", run.rates.sensors_hz),
-        ("run.rates.control_hz", run.rates.control_hz),
-        ("run.rates.actuators_hz", run.rates.actuators_hz),
-        ("run.esc.command_rate_hz", run.esc.command_rate_hz),
-        (
-            "run.emulated_esc.status_rate_hz",
-            run.emulated_esc.status_rate_hz,
-        ),
-        (
-            "run.emulated_sensors.ahrs_rate_hz",
-            run.emulated_sensors.ahrs_rate_hz,
-        ),
-        (
-            "run.emulated_sensors.gnss_rate_hz",
-            run.emulated_sensors.gnss_rate_hz,
-        ),
-    ] {
-        let period = duration(k, 1.0 / hz)?;
+    let node_rates = run.rates.per_node().map(|(k, hz)| (format!("run.{k}"), hz));
+    for (k, hz) in node_rates.chain(
+        [
+            ("run.esc.command_rate_hz", run.esc.command_rate_hz),
+            (
+                "run.emulated_esc.status_rate_hz",
+                run.emulated_esc.status_rate_hz,
+            ),
+            (
+                "run.emulated_sensors.ahrs_rate_hz",
+                run.emulated_sensors.ahrs_rate_hz,
+            ),
+            (
+                "run.emulated_sensors.gnss_rate_hz",
+                run.emulated_sensors.gnss_rate_hz,
+            ),
+        ]
+        .map(|(k, hz)| (k.to_string(), hz)),
+    ) {
+        let period = duration(&k, 1.0 / hz)?;
         if period.is_zero() {
             return Err(format!("{k}: {hz} Hz has a zero period"));
         }
     }
-    for (k, rt) in [
-        ("plant", &run.realtime.plant),
-        ("sensors", &run.realtime.sensors),
-        ("control", &run.realtime.control),
-        ("actuators", &run.realtime.actuators),
-    ] {
+    for (k, rt) in run.realtime.per_node() {
         if let Some(ns) = rt.timer_slack_ns {
             duration(
                 &format!("run.realtime.{k}.timer_slack_ns"),
@@ -471,12 +466,7 @@ pub(crate) fn check_derived(cfg: &Config) -> Result<(), String> {
             )
         })?;
     }
-    for (k, rt) in [
-        ("plant", &cfg.run.realtime.plant),
-        ("sensors", &cfg.run.realtime.sensors),
-        ("control", &cfg.run.realtime.control),
-        ("actuators", &cfg.run.realtime.actuators),
-    ] {
+    for (k, rt) in cfg.run.realtime.per_node() {
         if rt.cpu_affinity.len() > MAX_CPUS {
             return Err(format!(
                 "config key `run.realtime.{k}.cpu_affinity`: {} CPUs listed, at most {MAX_CPUS}",

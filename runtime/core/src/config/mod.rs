@@ -92,13 +92,42 @@ pub struct RatesConfig {
 }
 
 impl Default for RatesConfig {
+    /// The default rates of the table of nodes ([`crate::nodes::NODES`]).
     fn default() -> Self {
+        use crate::nodes::NodeName;
         Self {
-            plant_hz: 1000.0,
-            sensors_hz: 1000.0,
-            control_hz: 1000.0,
-            actuators_hz: 400.0,
+            plant_hz: NodeName::Plant.spec().default_rate_hz,
+            sensors_hz: NodeName::Sensors.spec().default_rate_hz,
+            control_hz: NodeName::Control.spec().default_rate_hz,
+            actuators_hz: NodeName::Actuators.spec().default_rate_hz,
         }
+    }
+}
+
+impl RatesConfig {
+    /// The rate of `node`: `run.rates.<node>_hz` (Hz).
+    ///
+    /// ```
+    /// use valhil_core::config::RatesConfig;
+    /// use valhil_core::nodes::NodeName;
+    /// assert_eq!(RatesConfig::default().hz(NodeName::Actuators), 400.0);
+    /// ```
+    pub fn hz(&self, node: crate::nodes::NodeName) -> f64 {
+        use crate::nodes::NodeName;
+        match node {
+            NodeName::Plant => self.plant_hz,
+            NodeName::Sensors => self.sensors_hz,
+            NodeName::Control => self.control_hz,
+            NodeName::Actuators => self.actuators_hz,
+        }
+    }
+
+    /// Each node of [`crate::nodes::NODES`] with its key below `run` (`rates.<node>_hz`) and
+    /// its rate (Hz).
+    pub fn per_node(&self) -> impl Iterator<Item = (String, f64)> + '_ {
+        crate::nodes::NODES
+            .iter()
+            .map(|n| (format!("rates.{}_hz", n.key), self.hz(n.name)))
     }
 }
 
@@ -153,6 +182,24 @@ pub struct RealtimeConfig {
     pub control: crate::rtloop::RtConfig,
     /// The actuators node.
     pub actuators: crate::rtloop::RtConfig,
+}
+
+impl RealtimeConfig {
+    /// The `[run.realtime.<node>]` table of `node`.
+    pub fn of(&self, node: crate::nodes::NodeName) -> &crate::rtloop::RtConfig {
+        use crate::nodes::NodeName;
+        match node {
+            NodeName::Plant => &self.plant,
+            NodeName::Sensors => &self.sensors,
+            NodeName::Control => &self.control,
+            NodeName::Actuators => &self.actuators,
+        }
+    }
+
+    /// Each node of [`crate::nodes::NODES`] with its key (`plant`, ...) and its table.
+    pub fn per_node(&self) -> impl Iterator<Item = (&'static str, &crate::rtloop::RtConfig)> {
+        crate::nodes::NODES.iter().map(|n| (n.key, self.of(n.name)))
+    }
 }
 
 /// Settings of `valhil run` and the nodes.
@@ -305,15 +352,9 @@ impl RunConfig {
                 format!("must be finite and > 0, got {}", self.watchdog_timeout_s),
             );
         }
-        let r = &self.rates;
-        for (k, v) in [
-            ("rates.plant_hz", r.plant_hz),
-            ("rates.sensors_hz", r.sensors_hz),
-            ("rates.control_hz", r.control_hz),
-            ("rates.actuators_hz", r.actuators_hz),
-        ] {
+        for (k, v) in self.rates.per_node() {
             if !(v.is_finite() && (1.0..=10_000.0).contains(&v)) {
-                return bad(k, format!("must be within 1..=10000 Hz, got {v}"));
+                return bad(&k, format!("must be within 1..=10000 Hz, got {v}"));
             }
         }
         self.esc.validate("run.esc").map_err(|e| e.to_string())?;
@@ -326,12 +367,7 @@ impl RunConfig {
         self.sensor_reader
             .validate("run.sensor_reader")
             .map_err(|e| e.to_string())?;
-        for (k, rt) in [
-            ("plant", &self.realtime.plant),
-            ("sensors", &self.realtime.sensors),
-            ("control", &self.realtime.control),
-            ("actuators", &self.realtime.actuators),
-        ] {
+        for (k, rt) in self.realtime.per_node() {
             rt.validate()
                 .map_err(|e| format!("config key `run.realtime.{k}`: {e}"))?;
         }

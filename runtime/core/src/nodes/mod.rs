@@ -5,48 +5,43 @@
 //! | `plant` | ESC commands on the bus, Tic commands on its pty | the simulated airframe in real time; plays the ESCs, the AHRS and the GNSS on the bus and the Tic boards on a pty | bus frames, `truth` |
 //! | `sensors` | AHRS and GNSS on the bus | decodes them into a state estimate | `state` |
 //! | `control` | `state`, `feedback` | mission, cascades and mixer of the configured airframe | `setpoint`, `command` |
-//! | `actuators` | `command`, `operator` | arming, watchdog, failsafe; DroneCAN ESC commands and Tic commands | bus frames, serial, `feedback` |
+//! | `actuators` | `command`, `operator`, `state` | arming, watchdog, failsafe; DroneCAN ESC commands and Tic commands | bus frames, serial, `feedback` |
+//!
+//! The streams each node reads and publishes are listed once, in [`NODES`].
+//!
+//! Each node is a [`Node`]: built from the config and its devices (transports behind small
+//! traits: a [`CanBus`], the Tic boards), it is started, ticked with plain input values
+//! (samples, the [`Tick`] with the loop's time) and returns plain output values, and is
+//! stopped. It never touches iceoryx2, a clock or the stop flag: one generic runtime function,
+//! [`run`], owns the fixed-rate loop, the real-time setup, the health publishing, the stop
+//! flag and the events, and moves samples between the node and its streams through the
+//! node's [`Ports`]. So a node's step runs as well in a test, in one thread, with no process
+//! and no iceoryx2 (see `tests/lockstep.rs`): what deterministic replay builds on.
 //!
 //! Each loop reads the newest sample of each input at its own tick, so a slow or dead
 //! producer never blocks a consumer. Every node publishes its loop health and its events.
 //! On hardware the plant node is absent and nothing else changes but the config.
 
-pub mod safety;
+pub mod actuators;
+pub mod control;
+pub mod plant;
+pub mod sensors;
 
 use std::ops::ControlFlow;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use nalgebra::Vector3;
-use valhil_controllers::cascade::{FlightController, Setpoint, StateEstimate as CtlState};
-use valhil_controllers::mission::Mission;
 use valhil_drivers::can::{BusOptions, CanBus, open_bus};
-use valhil_drivers::emulated::escs::EmulatedEscs;
-use valhil_drivers::emulated::sensors::{EmulatedSensors, SensorTruth};
-use valhil_drivers::esc::EscDriver;
-use valhil_drivers::sensors::SensorReader;
-use valhil_drivers::tic::bus::{TicBus, TicPtyEmulator};
-use valhil_drivers::tic::driver::{TicDriver, TicDriverConfig};
-use valhil_drivers::tic::emulator::EmulatedTicConfig;
-use valhil_drivers::tic::transport::{SharedPort, open_serial};
-use valhil_plant::params::Airframe;
-use valhil_plant::{ActuatorDemand, Plant};
 
-use crate::config::{Config, controller_airframe, vehicle_constants};
-use crate::ipc::samples::{
-    self, ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId,
-    OperatorCommand, PlantTruth, SetpointSample, StateEstimate, operator_code,
-};
+use crate::config::Config;
+use crate::ipc::samples::{self, Event, EventLevel, LoopHealth, NodeId};
 use crate::ipc::services::{ServiceSet, Stream};
-use crate::nodes::safety::{
-    FailsafeReason, PreArm, Safety, SafetyEvent, SafetyState, pre_arm_check,
-};
-use crate::rtloop::{FixedRateLoop, KernelRt, MissPolicy, RtConfig};
+use crate::rtloop::{FixedRateLoop, KernelRt, MissPolicy, RtConfig, Tick};
 
-/// Which node a process runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+/// Which node a process runs. The variants are in the order of [`NODES`] (a test checks it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum NodeName {
     /// The simulated plant (bench only).
     Plant,
@@ -58,24 +53,95 @@ pub enum NodeName {
     Actuators,
 }
 
+/// One row of the table of nodes: what a node is called, how it is identified in samples,
+/// its default loop rate and the streams it reads and publishes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NodeSpec {
+    /// The node.
+    pub name: NodeName,
+    /// Its lower-case name: `valhil node <key>`, `run.rates.<key>_hz`, `[run.realtime.<key>]`,
+    /// the `health/<key>` stream.
+    pub key: &'static str,
+    /// Its id in samples ([`LoopHealth::node`], [`Event::node`]).
+    pub id: NodeId,
+    /// The default of `run.rates.<key>_hz` (Hz).
+    pub default_rate_hz: f64,
+    /// The streams it reads (device I/O, the bus and serial lines, is not a stream).
+    pub inputs: &'static [Stream],
+    /// The streams it publishes, besides its own `health/<key>` and the shared `events`,
+    /// which every node publishes.
+    pub outputs: &'static [Stream],
+    /// Runs only with a simulated plant (`run.simulated_plant = true`).
+    pub simulated_only: bool,
+}
+
+/// The table of nodes, in data-path order: plant -> sensors -> control -> actuators.
+pub const NODES: [NodeSpec; 4] = [
+    NodeSpec {
+        name: NodeName::Plant,
+        key: "plant",
+        id: NodeId::Plant,
+        default_rate_hz: 1000.0,
+        inputs: &[],
+        outputs: &[Stream::Truth],
+        simulated_only: true,
+    },
+    NodeSpec {
+        name: NodeName::Sensors,
+        key: "sensors",
+        id: NodeId::Sensors,
+        default_rate_hz: 1000.0,
+        inputs: &[],
+        outputs: &[Stream::State],
+        simulated_only: false,
+    },
+    NodeSpec {
+        name: NodeName::Control,
+        key: "control",
+        id: NodeId::Control,
+        default_rate_hz: 1000.0,
+        inputs: &[Stream::State, Stream::Feedback],
+        outputs: &[Stream::Command, Stream::Setpoint],
+        simulated_only: false,
+    },
+    NodeSpec {
+        name: NodeName::Actuators,
+        key: "actuators",
+        id: NodeId::Actuators,
+        default_rate_hz: 400.0,
+        inputs: &[Stream::Command, Stream::Operator, Stream::State],
+        outputs: &[Stream::Feedback],
+        simulated_only: false,
+    },
+];
+
 impl NodeName {
-    /// Lower-case name.
-    pub fn name(self) -> &'static str {
-        match self {
-            NodeName::Plant => "plant",
-            NodeName::Sensors => "sensors",
-            NodeName::Control => "control",
-            NodeName::Actuators => "actuators",
-        }
+    /// Every node, in the order of [`NODES`].
+    pub const ALL: [NodeName; 4] = [NODES[0].name, NODES[1].name, NODES[2].name, NODES[3].name];
+
+    /// The node's row of [`NODES`].
+    ///
+    /// ```
+    /// use valhil_core::nodes::NodeName;
+    /// assert_eq!(NodeName::Actuators.spec().default_rate_hz, 400.0);
+    /// ```
+    pub const fn spec(self) -> &'static NodeSpec {
+        &NODES[self as usize]
     }
 
-    fn id(self) -> NodeId {
-        match self {
-            NodeName::Plant => NodeId::Plant,
-            NodeName::Sensors => NodeId::Sensors,
-            NodeName::Control => NodeId::Control,
-            NodeName::Actuators => NodeId::Actuators,
-        }
+    /// Lower-case name (the table's `key`).
+    pub fn name(self) -> &'static str {
+        self.spec().key
+    }
+
+    /// The node's id in samples (the table's `id`).
+    pub fn id(self) -> NodeId {
+        self.spec().id
+    }
+
+    /// The node called `key`, if any.
+    pub fn from_key(key: &str) -> Option<NodeName> {
+        NODES.iter().find(|s| s.key == key).map(|s| s.name)
     }
 }
 
@@ -112,13 +178,7 @@ pub fn cannot_take_off(cfg: &Config) -> Option<String> {
 
 /// The `[run.realtime.<node>]` table of `node`.
 pub fn realtime_config(cfg: &Config, node: NodeName) -> &RtConfig {
-    let rt = &cfg.run.realtime;
-    match node {
-        NodeName::Plant => &rt.plant,
-        NodeName::Sensors => &rt.sensors,
-        NodeName::Control => &rt.control,
-        NodeName::Actuators => &rt.actuators,
-    }
+    cfg.run.realtime.of(node)
 }
 
 /// The priority of the actuators' Tic thread: one below the actuators loop's `SCHED_FIFO`
@@ -130,7 +190,92 @@ pub fn tic_thread_priority(actuators: &RtConfig) -> Option<u8> {
         .map(|p| p.saturating_sub(1).max(1))
 }
 
-/// What every node needs: the config, the services and a stop flag.
+/// A node process's bus participant (as [`NodeContext::bus`] opens it).
+pub type ProcessBus = Box<dyn CanBus + Send>;
+
+/// A state sample older than this is not flown on, nor armed on (ns).
+pub const STATE_STALE_NS: u64 = 100_000_000;
+
+/// Where a node's events go: the `events` stream in a process ([`NodeContext`]), a `Vec` in a
+/// test.
+pub trait EventSink {
+    /// Reports one event.
+    fn event(&mut self, level: EventLevel, code: u32, message: &str);
+}
+
+/// Events collected in memory, for tests and replay: `(level, code, message)`.
+impl EventSink for Vec<(EventLevel, u32, String)> {
+    fn event(&mut self, level: EventLevel, code: u32, message: &str) {
+        self.push((level, code, message.to_string()));
+    }
+}
+
+/// A node's step logic, in the manner of copper-rs' tasks: built from the config and its
+/// devices, started, ticked, stopped. A node reads no clock, opens no service and sees no stop
+/// flag: time comes in the [`Tick`], samples in [`Node::Input`], and whatever it does goes out
+/// as [`Node::Output`], as [`EventSink`] events or through its devices' traits (a test double
+/// can stand in for each).
+///
+/// ```
+/// use valhil_core::config::Config;
+/// use valhil_core::ipc::samples::{ActuatorFeedback, StateEstimate};
+/// use valhil_core::nodes::control::{ControlIdentity, ControlInput, ControlNode};
+/// use valhil_core::nodes::Node;
+/// use valhil_core::rtloop::Tick;
+///
+/// let mut node = ControlNode::new(&Config::default(), ControlIdentity::default())?;
+/// let mut events = Vec::new();
+/// let tick = Tick { index: 0, seq: 0, deadline_ns: 1_000_000, wake_ns: 1_000_000, skipped: 0,
+///                   period_ns: 1_000_000, start_ns: 1_000_000 };
+/// let state = StateEstimate { timestamp_ns: 1_000_000, ..StateEstimate::default() };
+/// let out = node.tick(&tick, ControlInput { state: Some(state), feedback: None }, &mut events)?;
+/// assert_eq!(out.unwrap().command.armed, 0); // no feedback yet: not armed
+/// # Ok::<(), anyhow::Error>(())
+/// ```
+pub trait Node: Sized {
+    /// Which node of [`NODES`] this is (its rate and real-time table come from there).
+    const NAME: NodeName;
+    /// What the node is built with besides the config: its transports and identities.
+    type Devices;
+    /// What one tick reads from the node's input streams.
+    type Input;
+    /// What one tick publishes on the node's output streams.
+    type Output;
+
+    /// Builds the node from the resolved config and its devices.
+    fn new(cfg: &Config, devices: Self::Devices) -> Result<Self>;
+
+    /// Called once, at `now_ns`, before the first tick.
+    fn start(&mut self, now_ns: u64, events: &mut dyn EventSink) -> Result<()> {
+        let _ = (now_ns, events);
+        Ok(())
+    }
+
+    /// One step at `tick.wake_ns` on `input`. An error stops the node (after [`Node::stop`]).
+    fn tick(
+        &mut self,
+        tick: &Tick,
+        input: Self::Input,
+        events: &mut dyn EventSink,
+    ) -> Result<Self::Output>;
+
+    /// Called once, at `now_ns`, after the last tick, however the loop ended.
+    fn stop(&mut self, now_ns: u64, events: &mut dyn EventSink) -> Result<()> {
+        let _ = (now_ns, events);
+        Ok(())
+    }
+}
+
+/// A node's streams in a process: reads its [`Node::Input`] before each tick and publishes its
+/// [`Node::Output`] after it.
+pub trait Ports<N: Node> {
+    /// The inputs of this tick (the newest samples of the input streams).
+    fn read(&mut self) -> N::Input;
+    /// Publishes a tick's outputs.
+    fn write(&mut self, output: &N::Output);
+}
+
+/// What every node process needs: the config, the services and a stop flag.
 pub struct NodeContext {
     /// Resolved configuration.
     pub cfg: Config,
@@ -138,7 +283,7 @@ pub struct NodeContext {
     pub services: ServiceSet,
     /// Set by SIGINT/SIGTERM.
     pub stop: Arc<AtomicBool>,
-    node: NodeId,
+    name: NodeName,
     events: crate::ipc::services::SamplePublisher<Event>,
     rt: Option<KernelRt>,
 }
@@ -156,27 +301,42 @@ impl NodeContext {
             cfg,
             services,
             stop,
-            node: node.id(),
+            name: node,
             events,
             rt: None,
         })
     }
 
+    /// The node this context was opened for.
+    pub fn node(&self) -> NodeName {
+        self.name
+    }
+
     /// Publishes an event (and prints it on stderr).
     pub fn event(&mut self, level: EventLevel, code: u32, message: &str) {
-        eprintln!("[{}] {:?}: {message}", self.node, level);
+        let id = self.name.id();
+        eprintln!("[{id}] {level:?}: {message}");
         let _ = self
             .events
-            .publish_stamped(Event::new(level, code, self.node, message));
+            .publish_stamped(Event::new(level, code, id, message));
+    }
+
+    /// Opens the CAN bus of `run.bus` (a node opens one participant per use).
+    pub fn bus(&self) -> Result<Box<dyn CanBus + Send>> {
+        let spec = &self.cfg.run.bus;
+        let opts = BusOptions::default();
+        open_bus(spec, &opts)
+            .with_context(|| format!("opening CAN bus `{spec}` (config key run.bus)"))
     }
 
     /// A publisher of this node's loop health.
     fn health_publisher(&self) -> Result<HealthPublisher> {
+        let node = self.name.id();
         Ok(HealthPublisher {
             publisher: self
                 .services
-                .publisher::<LoopHealth>(Stream::Health(self.node))?,
-            node: self.node,
+                .publisher::<LoopHealth>(Stream::Health(node))?,
+            node,
             rt: self.rt.clone(),
         })
     }
@@ -184,7 +344,8 @@ impl NodeContext {
     /// Applies `[run.realtime.<node>]` on the calling thread, the one that runs the node's
     /// loop (so the loop itself is built without a real-time request), and reads back what
     /// the kernel reports. Under `strict`, a refused step is an error naming the key.
-    fn apply_realtime(&mut self, node: NodeName) -> Result<KernelRt> {
+    fn apply_realtime(&mut self) -> Result<KernelRt> {
+        let node = self.name;
         let rt = realtime_config(&self.cfg, node).clone();
         rt.apply()
             .with_context(|| format!("config key `run.realtime.{}`", node.name()))?;
@@ -201,12 +362,11 @@ impl NodeContext {
             .stop_flag(self.stop.clone())
             .build()?)
     }
+}
 
-    fn bus(&self) -> Result<Box<dyn CanBus + Send>> {
-        let spec = &self.cfg.run.bus;
-        let opts = BusOptions::default();
-        open_bus(spec, &opts)
-            .with_context(|| format!("opening CAN bus `{spec}` (config key run.bus)"))
+impl EventSink for NodeContext {
+    fn event(&mut self, level: EventLevel, code: u32, message: &str) {
+        NodeContext::event(self, level, code, message);
     }
 }
 
@@ -248,826 +408,143 @@ impl HealthPublisher {
     }
 }
 
-/// Runs `node` until its stop flag is set. `tic_port` overrides the Tic port (the plant's
-/// pty, passed by `valhil run`).
-pub fn run_node(ctx: &mut NodeContext, node: NodeName, tic_port: Option<String>) -> Result<()> {
-    let rt = match ctx.apply_realtime(node) {
-        Ok(rt) => rt,
-        Err(e) => {
-            ctx.event(
-                EventLevel::Error,
-                samples::event_code::NODE_STOP,
-                &format!("{} node failed: {e:#}", node.name()),
-            );
-            return Err(e);
-        }
-    };
-    ctx.event(
-        EventLevel::Info,
-        samples::event_code::NODE_START,
-        &format!("{} node started; {}", node.name(), rt.describe()),
+/// Runs node `N` in this process until the stop flag is set or a tick fails: applies
+/// `[run.realtime.<node>]` on this thread and reports it, builds the node and its ports with
+/// `open`, starts it, ticks it at `run.rates.<node>_hz` on a [`FixedRateLoop`]
+/// ([`MissPolicy::Skip`]) moving samples through its [`Ports`], publishes its loop health
+/// every 500 ms, stops it, and reports the start, the stop or the failure as events.
+pub fn run<N, P>(
+    ctx: &mut NodeContext,
+    open: impl FnOnce(&mut NodeContext) -> Result<(N, P)>,
+) -> Result<()>
+where
+    N: Node,
+    P: Ports<N>,
+{
+    anyhow::ensure!(
+        ctx.name == N::NAME,
+        "the context of the {} node cannot run the {} node",
+        ctx.name.name(),
+        N::NAME.name()
     );
-    let r = match node {
-        NodeName::Plant => plant_node(ctx),
-        NodeName::Sensors => sensors_node(ctx),
-        NodeName::Control => control_node(ctx),
-        NodeName::Actuators => actuators_node(ctx, tic_port),
-    };
+    let name = N::NAME.name();
+    let r = ctx.apply_realtime().and_then(|rt| {
+        ctx.event(
+            EventLevel::Info,
+            samples::event_code::NODE_START,
+            &format!("{name} node started; {}", rt.describe()),
+        );
+        let (mut node, mut ports) = open(ctx)?;
+        drive(ctx, &mut node, &mut ports)
+    });
     match &r {
         Ok(()) => ctx.event(
             EventLevel::Info,
             samples::event_code::NODE_STOP,
-            &format!("{} node stopped", node.name()),
+            &format!("{name} node stopped"),
         ),
         Err(e) => ctx.event(
             EventLevel::Error,
             samples::event_code::NODE_STOP,
-            &format!("{} node failed: {e:#}", node.name()),
+            &format!("{name} node failed: {e:#}"),
         ),
     }
     r
 }
 
-fn plant_node(ctx: &mut NodeContext) -> Result<()> {
-    let cfg = ctx.cfg.clone();
-    anyhow::ensure!(
-        cfg.run.simulated_plant,
-        "config key run.simulated_plant is false: there is no plant to run"
+/// The loop of [`run`], once the node is built.
+fn drive<N: Node, P: Ports<N>>(ctx: &mut NodeContext, node: &mut N, ports: &mut P) -> Result<()> {
+    let mut lp = ctx.fixed_loop(ctx.cfg.run.rates.hz(N::NAME))?;
+    let mut hp = ctx.health_publisher()?;
+    node.start(samples::now_ns(), ctx)?;
+    let mut error: Option<anyhow::Error> = None;
+    let looped = lp.run_with_health(
+        |tick| {
+            let input = ports.read();
+            match node.tick(tick, input, ctx) {
+                Ok(out) => {
+                    ports.write(&out);
+                    ControlFlow::Continue(())
+                }
+                Err(e) => {
+                    error = Some(e);
+                    ControlFlow::Break(())
+                }
+            }
+        },
+        |h| hp.publish(h),
     );
-    let mut params = cfg.plant.clone();
-    params.mass_kg = run_mass_kg(&cfg);
-    // The emulated Tic boards move the arms at their own configured speed and acceleration.
-    params.stepper.max_speed_m_s = f64::INFINITY;
-    params.stepper.max_accel_m_s2 = f64::INFINITY;
-    let airframe = cfg.run.airframe;
-    let dt_s = 1.0 / cfg.run.rates.plant_hz;
-    let start_xy = cfg
-        .mission
-        .waypoints_m
-        .first()
-        .copied()
-        .unwrap_or([0.0, 0.0]);
-    let mut plant = Plant::builder(params.clone(), airframe)
-        .dt_s(dt_s)
-        .start(valhil_plant::dynamics::RigidBodyState::at_rest(
-            Vector3::new(start_xy[0], start_xy[1], 0.0),
-        ))
-        .build()?;
-    let mut esc_bus = ctx.bus()?;
-    let mut sensor_bus = ctx.bus()?;
-    let mut escs = EmulatedEscs::new(cfg.run.emulated_esc.clone())?;
-    let mut sensors = EmulatedSensors::new(cfg.run.emulated_sensors.clone())?;
-    let tic = &cfg.run.tic;
-    let mut tics = if tic.ports.iter().any(|p| p == "emulated") {
-        let emu = TicPtyEmulator::new(TicBus::with_devices(4, EmulatedTicConfig::default()))
-            .context("creating the emulated Tic boards' pty")?;
-        // `valhil run` reads this line to hand the pty to the actuator node.
-        println!("tic-pty {}", emu.slave_path().display());
-        use std::io::Write;
-        let _ = std::io::stdout().flush();
-        Some(emu)
-    } else {
-        None
-    };
-    let mut truth_pub = ctx.services.publisher::<PlantTruth>(Stream::Truth)?;
-    let mut lp = ctx.fixed_loop(cfg.run.rates.plant_hz)?;
-    let start_ns = samples::now_ns();
-    let nominal = params.arms.nominal_m();
-    let mut arms_m = [nominal; 4];
-    let mut crashed_reported = false;
-    let mut error: Option<anyhow::Error> = None;
-    let mut hp = ctx.health_publisher()?;
-    lp.run_with_health(
-        |tick| {
-            let now = tick.wake_ns;
-            if let Err(e) = escs.poll(esc_bus.as_mut(), now) {
-                error = Some(e.into());
-                return ControlFlow::Break(());
-            }
-            // A crashed vehicle stays on the ground: its rotors are stopped.
-            let w_cmd = if crashed_reported {
-                [0.0; 4]
-            } else {
-                escs.commanded_rad_s(now)
-            };
-            if let Some(t) = tics.as_mut() {
-                if let Err(e) = t.poll(now.saturating_sub(start_ns)) {
-                    error = Some(anyhow::Error::new(e).context("serving the Tic pty"));
-                    return ControlFlow::Break(());
-                }
-                for (i, d) in cfg.run.tic.device_numbers.iter().enumerate() {
-                    if let Some(b) = t.bus().board(*d) {
-                        let steps = b.current_position();
-                        arms_m[i] =
-                            (f64::from(steps) - f64::from(tic.zero_offset_steps)) / tic.steps_per_m;
-                    }
-                }
-            }
-            let demand = ActuatorDemand {
-                rotor_speed_rad_s: w_cmd,
-                arm_m: arms_m,
-            };
-            for _ in 0..=tick.skipped {
-                plant.step(&demand);
-            }
-            escs.set_measured_rad_s(plant.rotor_speeds_rad_s());
-            let s = plant.state();
-            let f = plant.specific_force_body_m_s2();
-            sensors.set_truth(
-                SensorTruth {
-                    position_m: s.position_m.into(),
-                    velocity_m_s: s.velocity_m_s.into(),
-                    euler_rad: s.euler_rad.into(),
-                    euler_rate_rad_s: s.euler_rate_rad_s.into(),
-                    specific_force_body_m_s2: f.into(),
-                },
-                now,
-            );
-            if let Err(e) = sensors.poll(sensor_bus.as_mut(), now) {
-                error = Some(e.into());
-                return ControlFlow::Break(());
-            }
-            let c = plant.contact();
-            let u = plant.inputs();
-            let _ = truth_pub.publish_stamped(PlantTruth {
-                sim_time_s: plant.time_s(),
-                position_m: s.position_m.into(),
-                velocity_m_s: s.velocity_m_s.into(),
-                attitude_rad: s.euler_rad.into(),
-                rates_rad_s: s.euler_rate_rad_s.into(),
-                rotor_speed_rad_s: plant.rotor_speeds_rad_s(),
-                arm_m: plant.arm_lengths_m(),
-                inputs: [u.thrust_n, u.torque_nm.x, u.torque_nm.y, u.torque_nm.z],
-                on_ground: u8::from(c.on_ground),
-                airborne_once: u8::from(c.airborne_once),
-                crashed: u8::from(c.crashed),
-                ..PlantTruth::default()
-            });
-            if c.crashed && !crashed_reported {
-                crashed_reported = true;
-                let td = plant.last_touchdown().unwrap_or_default();
-                let g = params.ground;
-                ctx.event(
-                    EventLevel::Error,
-                    samples::event_code::CRASH,
-                    &format!(
-                        "plant crashed: touchdown {:.2} m/s, tilt {:.3} rad (limits {:.2} m/s, {:.3} rad)",
-                        td.speed_m_s, td.tilt_rad, g.crash_speed_m_s, g.crash_tilt_rad
-                    ),
-                );
-            }
-            ControlFlow::Continue(())
-        },
-        |h| hp.publish(h),
-    )?;
-    error.map_or(Ok(()), Err)
-}
-
-fn sensors_node(ctx: &mut NodeContext) -> Result<()> {
-    let cfg = ctx.cfg.clone();
-    let mut bus = ctx.bus()?;
-    let mut reader = SensorReader::new(cfg.run.sensor_reader.clone())?;
-    let mut state_pub = ctx.services.publisher::<StateEstimate>(Stream::State)?;
-    let mut lp = ctx.fixed_loop(cfg.run.rates.sensors_hz)?;
-    let mut error: Option<anyhow::Error> = None;
-    let mut hp = ctx.health_publisher()?;
-    let mut seq = 0u64;
-    lp.run_with_health(
-        |tick| {
-            let now = tick.wake_ns;
-            if let Err(e) = reader.poll(bus.as_mut(), now) {
-                error = Some(e.into());
-                return ControlFlow::Break(());
-            }
-            if reader.is_fresh(now) {
-                let e = reader.estimate();
-                seq += 1;
-                let _ = state_pub.publish_stamped(StateEstimate {
-                    position_m: e.position_m,
-                    velocity_m_s: e.velocity_m_s,
-                    attitude_rad: e.euler_rad,
-                    rates_rad_s: e.euler_rate_rad_s,
-                    source_timestamp_ns: e.ahrs.map_or(0, |a| a.received_ns),
-                    source_sequence: seq,
-                    ..StateEstimate::default()
-                });
-            }
-            ControlFlow::Continue(())
-        },
-        |h| hp.publish(h),
-    )?;
-    error.map_or(Ok(()), Err)
-}
-
-fn to_ctl_state(s: &StateEstimate) -> CtlState {
-    CtlState {
-        position_m: Vector3::from(s.position_m),
-        velocity_m_s: Vector3::from(s.velocity_m_s),
-        euler_rad: Vector3::from(s.attitude_rad),
-        euler_rate_rad_s: Vector3::from(s.rates_rad_s),
-    }
-}
-
-/// A state sample older than this is not flown on (ns).
-const STATE_STALE_NS: u64 = 100_000_000;
-
-fn control_node(ctx: &mut NodeContext) -> Result<()> {
-    let cfg = ctx.cfg.clone();
-    let mut params = cfg.plant.clone();
-    params.mass_kg = run_mass_kg(&cfg);
-    let airframe = cfg.run.airframe;
-    let mut fc = FlightController::new(
-        controller_airframe(airframe),
-        vehicle_constants(&params),
-        &cfg.control,
-    )?;
-    let mut mission = Mission::new(cfg.mission.clone())?;
-    let mut state_sub = ctx.services.subscriber::<StateEstimate>(Stream::State)?;
-    let mut feedback_sub = ctx
-        .services
-        .subscriber::<ActuatorFeedback>(Stream::Feedback)?;
-    let mut cmd_pub = ctx.services.publisher::<ActuatorCommand>(Stream::Command)?;
-    let (incarnation, incarnation_token) = crate::supervision::control_identity_from_env()?;
-    let mut sp_pub = ctx.services.publisher::<SetpointSample>(Stream::Setpoint)?;
-    let dt_s = 1.0 / cfg.run.rates.control_hz;
-    let mut lp = ctx.fixed_loop(cfg.run.rates.control_hz)?;
-    let mut last_state: Option<StateEstimate> = None;
-    let mut armed = false;
-    let mut mission_start_ns: Option<u64> = None;
-    let mut hp = ctx.health_publisher()?;
-    lp.run_with_health(
-        |tick| {
-            let now = tick.wake_ns;
-            if let Ok(Some(s)) = state_sub.latest() {
-                last_state = Some(s);
-            }
-            if let Ok(Some(f)) = feedback_sub.latest() {
-                let now_armed = f.armed != 0;
-                if now_armed && !armed {
-                    // A new flight: the mission and the integrators start at arming.
-                    fc.reset();
-                    if mission_start_ns.is_none() {
-                        mission_start_ns = Some(now);
-                    }
-                }
-                armed = now_armed;
-            }
-            let Some(state) = last_state else {
-                return ControlFlow::Continue(());
-            };
-            if now.saturating_sub(state.timestamp_ns) > STATE_STALE_NS {
-                return ControlFlow::Continue(());
-            }
-            let est = to_ctl_state(&state);
-            let t_s = mission_start_ns.map_or(0.0, |t0| now.saturating_sub(t0) as f64 * 1e-9);
-            let sp: Setpoint = if mission_start_ns.is_some() {
-                mission.update(t_s, &est)
-            } else {
-                Setpoint {
-                    position_m: est.position_m,
-                    ..Setpoint::default()
-                }
-            };
-            let out = fc.update(&est, &sp, dt_s);
-            let sat = &out.mix.saturation;
-            let _ = cmd_pub.publish_stamped(ActuatorCommand {
-                rotor_speed_rad_s: out.mix.rotor_speed_rad_s,
-                arm_m: out.mix.arm_m,
-                state_sequence: state.sequence,
-                state_timestamp_ns: state.timestamp_ns,
-                armed: u8::from(armed),
-                motor_saturated: sat.motors.map(u8::from),
-                arm_saturated: sat.arms.map(u8::from),
-                thrust_saturated: u8::from(sat.thrust),
-                torque_saturated: sat.torque.map(u8::from),
-                incarnation,
-                incarnation_token,
-                ..ActuatorCommand::default()
-            });
-            let _ = sp_pub.publish_stamped(SetpointSample {
-                position_m: sp.position_m.into(),
-                velocity_m_s: sp.velocity_m_s.into(),
-                yaw_rad: sp.yaw_rad,
-                phase: if mission_start_ns.is_some() {
-                    SetpointSample::phase_code(mission.phase())
-                } else {
-                    samples::phase_code::TAKE_OFF
-                },
-                reached_altitude: u8::from(mission.reached_altitude()),
-                ..SetpointSample::default()
-            });
-            ControlFlow::Continue(())
-        },
-        |h| hp.publish(h),
-    )?;
-    Ok(())
-}
-
-/// What the Tic thread shares with the actuator loop.
-#[derive(Debug, Clone, Copy, Default)]
-struct TicShared {
-    targets_m: [f64; 4],
-    measured_m: [f64; 4],
-    operation_state: [u8; 4],
-    error_bits: [u32; 4],
-    failures: [u32; 4],
-    faulted: [bool; 4],
-}
-
-/// Consecutive failed Tic exchanges that count as a fault.
-const TIC_FAILURES_FOR_FAULT: u32 = 5;
-
-/// A set target also resets the Tic's command timeout (1 s by default), so each board's target
-/// is sent when it changes and at least this often (ns).
-const TIC_RESEND_NS: u64 = 200_000_000;
-
-/// When to send each board its target: when it changed, and when it was last sent
-/// [`TIC_RESEND_NS`] ago or longer. Timed on the loop clock, not counted in grid slots: under
-/// [`MissPolicy::Skip`] a late loop skips slots, and a resend keyed on every 20th slot could be
-/// skipped for longer than the command timeout (it was, under the VM's emulated CPU: the
-/// boards timed out, entered safe start, and the failsafe stopped the flight).
-#[derive(Debug, Clone, Copy)]
-struct TargetResend {
-    sent_m: [f64; 4],
-    sent_ns: [Option<u64>; 4],
-}
-
-impl TargetResend {
-    fn new() -> Self {
-        Self {
-            sent_m: [f64::NAN; 4],
-            sent_ns: [None; 4],
-        }
-    }
-
-    /// Whether board `i` should be sent `target_m` at `now_ns`.
-    fn due(&self, i: usize, target_m: f64, now_ns: u64) -> bool {
-        target_m.is_finite()
-            && (self.sent_ns[i].is_none_or(|t| now_ns.saturating_sub(t) >= TIC_RESEND_NS)
-                || (target_m - self.sent_m[i]).abs() > 1e-5)
-    }
-
-    /// Board `i` was sent `target_m` at `now_ns`.
-    fn sent(&mut self, i: usize, target_m: f64, now_ns: u64) {
-        self.sent_m[i] = target_m;
-        self.sent_ns[i] = Some(now_ns);
-    }
-}
-
-/// Sets up the Tic boards: a driver per board, energized, out of safe start, with the
-/// stepper limits set, and a status read answered (a few tries, as a loaded machine can miss
-/// one response). The error names the arm.
-fn tic_init(
-    ports: Vec<SharedPort<serialport::TTYPort>>,
-    configs: Vec<TicDriverConfig>,
-    max_speed_m_s: f64,
-    max_accel_m_s2: f64,
-) -> Result<Vec<TicDriver<SharedPort<serialport::TTYPort>>>> {
-    let mut drivers = Vec::new();
-    for (i, (port, c)) in ports.into_iter().zip(configs).enumerate() {
-        let arm = i + 1;
-        let fail =
-            |e: valhil_drivers::tic::TicError| anyhow::anyhow!("Tic board of arm {arm}: {e}");
-        let mut d = TicDriver::new(port, c).map_err(fail)?;
-        d.energize_and_exit_safe_start().map_err(fail)?;
-        if max_speed_m_s.is_finite() {
-            d.set_max_speed_m_s(max_speed_m_s)
-                .map_err(fail)
-                .context("config key plant.stepper.max_speed_m_s")?;
-        }
-        if max_accel_m_s2.is_finite() {
-            d.set_max_accel_m_s2(max_accel_m_s2)
-                .map_err(fail)
-                .context("config key plant.stepper.max_accel_m_s2")?;
-            d.set_max_decel_m_s2(max_accel_m_s2)
-                .map_err(fail)
-                .context("config key plant.stepper.max_accel_m_s2")?;
-        }
-        let mut answered = d.read_status().map(|_| ());
-        for _ in 1..TIC_FAILURES_FOR_FAULT {
-            if answered.is_ok() {
-                break;
-            }
-            answered = d.read_status().map(|_| ());
-        }
-        answered
-            .map_err(fail)
-            .context("the board does not answer")?;
-        drivers.push(d);
-    }
-    Ok(drivers)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn tic_thread(
-    ports: Vec<SharedPort<serialport::TTYPort>>,
-    configs: Vec<TicDriverConfig>,
-    max_speed_m_s: f64,
-    max_accel_m_s2: f64,
-    shared: Arc<Mutex<TicShared>>,
-    stop: Arc<AtomicBool>,
-    rt: RtConfig,
-    rt_report: std::sync::mpsc::Sender<String>,
-    neutral_m: f64,
-    started: std::sync::mpsc::SyncSender<std::result::Result<(), String>>,
-) -> Result<()> {
-    // It inherited the actuators loop's scheduling; set its own (see `tic_thread_priority`).
-    if rt.sched_fifo_priority.is_some()
-        && let Err(e) = rt
-            .apply()
-            .context("config key `run.realtime.actuators` (the Tic thread)")
-    {
-        let _ = started.send(Err(format!("{e:#}")));
+    let stopped = node.stop(samples::now_ns(), ctx);
+    if let Some(e) = error {
         return Err(e);
     }
-    let _ = rt_report.send(KernelRt::of_this_thread().describe());
-    // The set-up's outcome goes to the actuators node before its loop starts: a board that
-    // cannot be set up is a start failure of the node, never a silently dead thread.
-    let mut drivers = match tic_init(ports, configs, max_speed_m_s, max_accel_m_s2) {
-        Ok(d) => {
-            let _ = started.send(Ok(()));
-            d
-        }
-        Err(e) => {
-            let _ = started.send(Err(format!("{e:#}")));
-            return Err(e);
-        }
-    };
-    let mut lp = FixedRateLoop::builder()
-        .rate_hz(100.0)
-        .miss_policy(MissPolicy::Skip)
-        .stop_flag(stop)
-        .build()?;
-    let mut resend = TargetResend::new();
-    lp.run(|tick| {
-        let targets = shared.lock().map(|s| s.targets_m).unwrap_or([f64::NAN; 4]);
-        for (i, d) in drivers.iter_mut().enumerate().take(4) {
-            if resend.due(i, targets[i], tick.wake_ns) && d.set_target_arm_m(targets[i]).is_ok() {
-                resend.sent(i, targets[i], tick.wake_ns);
-            }
-        }
-        // Read one board per tick, so each board is read at 25 Hz: its position three
-        // times out of four, its status the fourth.
-        let n = drivers.len().max(1) as u64;
-        let i = (tick.index % n) as usize;
-        let status_round = (tick.index / n).is_multiple_of(4);
-        if let Some(d) = drivers.get_mut(i) {
-            let ok = if status_round {
-                d.read_status().map(|st| {
-                    if let Ok(mut s) = shared.lock() {
-                        s.operation_state[i] = st.operation_state.to_u8();
-                        s.error_bits[i] = st.error_status.0;
-                        if st.error_status.0 != 0 && !s.faulted[i] {
-                            eprintln!(
-                                "[actuators] Error: Tic board of arm {}: error status {} (errors occurred: {})",
-                                i + 1,
-                                st.error_status.names().join(", "),
-                                st.errors_occurred.names().join(", ")
-                            );
-                        }
-                        s.faulted[i] = st.error_status.0 != 0;
-                    }
-                })
-            } else {
-                d.read_arm_m().map(|m| {
-                    if let Ok(mut s) = shared.lock() {
-                        s.measured_m[i] = m;
-                    }
-                })
-            };
-            if let Ok(mut s) = shared.lock() {
-                match ok {
-                    Ok(()) => s.failures[i] = 0,
-                    Err(e) => {
-                        s.failures[i] += 1;
-                        if s.failures[i] >= TIC_FAILURES_FOR_FAULT && !s.faulted[i] {
-                            eprintln!(
-                                "[actuators] Error: Tic board of arm {}: {} failed exchanges in a row, the last: {e}",
-                                i + 1,
-                                s.failures[i]
-                            );
-                            s.faulted[i] = true;
-                        }
-                    }
-                }
-            }
-        }
-        ControlFlow::Continue(())
-    })?;
-    // Stopped (Ctrl-C, SIGTERM, the supervisor gone): leave the arms at neutral.
-    for d in &mut drivers {
-        let _ = d.set_target_arm_m(neutral_m);
-    }
-    Ok(())
+    looped?;
+    stopped
 }
 
-fn actuators_node(ctx: &mut NodeContext, tic_port: Option<String>) -> Result<()> {
-    let cfg = ctx.cfg.clone();
-    let bus = ctx.bus()?;
-    let mut esc = EscDriver::new(bus, cfg.run.esc.clone())?;
-    let mut cmd_sub = ctx
-        .services
-        .subscriber::<ActuatorCommand>(Stream::Command)?;
-    let mut op_sub = ctx
-        .services
-        .subscriber::<OperatorCommand>(Stream::Operator)?;
-    let mut fb_pub = ctx
-        .services
-        .publisher::<ActuatorFeedback>(Stream::Feedback)?;
-    let mut state_sub = ctx.services.subscriber::<StateEstimate>(Stream::State)?;
-    let neutral = cfg.plant.arms.nominal_m();
-    let watchdog_ns = (cfg.run.watchdog_timeout_s * 1e9) as u64;
-    let mut safety =
-        Safety::new(watchdog_ns, neutral).with_max_rotor_speed(cfg.plant.omega_max_rad_s);
-    let mass_kg = run_mass_kg(&cfg);
-    let max_liftable_kg = max_liftable_mass_kg(&cfg.plant);
-    let mut guard = crate::supervision::CommandGuard::from_env()?;
-    let val = cfg.run.airframe == Airframe::Val;
-
-    // Tic boards: in a thread of their own, so serial waits never stall the loop.
-    let tic = &cfg.run.tic;
-    let port_paths: Vec<String> = tic
-        .ports
-        .iter()
-        .map(|p| {
-            if p == "emulated" {
-                tic_port.clone().unwrap_or_default()
-            } else {
-                p.clone()
-            }
-        })
-        .collect();
-    let shared = Arc::new(Mutex::new(TicShared {
-        targets_m: [neutral; 4],
-        measured_m: [neutral; 4],
-        ..TicShared::default()
-    }));
-    let mut tic_handle = None;
-    let (rt_tx, rt_rx) = std::sync::mpsc::channel::<String>();
-    if val {
-        anyhow::ensure!(
-            port_paths.iter().all(|p| !p.is_empty()),
-            "config key run.tic.ports says `emulated`, but no pty was given (run through `valhil run`, or pass --tic-port)"
-        );
-        let mut opened = Vec::new();
-        for p in &port_paths {
-            let port = open_serial(p, tic.baud)
-                .with_context(|| format!("opening Tic port {p} (config key run.tic.ports)"))?;
-            opened.push(SharedPort::new(port));
-        }
-        let ports: Vec<SharedPort<serialport::TTYPort>> = (0..4)
-            .map(|i| opened[if opened.len() == 4 { i } else { 0 }].clone())
-            .collect();
-        let configs = cfg.run.tic_driver_configs(&cfg.plant);
-        let (sh, st) = (shared.clone(), ctx.stop.clone());
-        let (vmax, amax) = (
-            cfg.plant.stepper.max_speed_m_s,
-            cfg.plant.stepper.max_accel_m_s2,
-        );
-        let tic_rt = RtConfig {
-            sched_fifo_priority: tic_thread_priority(&cfg.run.realtime.actuators),
-            strict: cfg.run.realtime.actuators.strict,
-            ..RtConfig::default()
-        };
-        let (started_tx, started_rx) = std::sync::mpsc::sync_channel(1);
-        let handle = std::thread::spawn(move || {
-            tic_thread(
-                ports, configs, vmax, amax, sh, st, tic_rt, rt_tx, neutral, started_tx,
-            )
-        });
-        // Wait for the boards before the loop starts. Bounded: each exchange of the set-up
-        // waits at most run.tic.response_timeout_ms (<= 10 s by its range).
-        let per_board_ms = tic
-            .response_timeout_ms
-            .saturating_mul(u64::from(TIC_FAILURES_FOR_FAULT) + 1);
-        let wait = Duration::from_millis(per_board_ms.saturating_mul(4)) + Duration::from_secs(5);
-        match started_rx.recv_timeout(wait) {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => {
-                let _ = handle.join();
-                anyhow::bail!("the Tic boards failed to start: {e}");
-            }
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                let _ = handle.join();
-                anyhow::bail!("the Tic boards failed to start: the Tic thread panicked");
-            }
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
-                ctx.stop.store(true, Ordering::SeqCst);
-                anyhow::bail!(
-                    "the Tic boards failed to start: no outcome within {} s",
-                    wait.as_secs()
-                );
-            }
-        }
-        tic_handle = Some(handle);
+/// Runs `node` until its stop flag is set. `tic_port` overrides the Tic port (the plant's
+/// pty, passed by `valhil run`).
+pub fn run_node(ctx: &mut NodeContext, node: NodeName, tic_port: Option<String>) -> Result<()> {
+    anyhow::ensure!(
+        ctx.name == node,
+        "the context of the {} node cannot run the {} node",
+        ctx.name.name(),
+        node.name()
+    );
+    match node {
+        NodeName::Plant => run(ctx, plant::open),
+        NodeName::Sensors => run(ctx, sensors::open),
+        NodeName::Control => run(ctx, control::open),
+        NodeName::Actuators => run(ctx, |ctx| actuators::open(ctx, tic_port)),
     }
-
-    let mut lp = ctx.fixed_loop(cfg.run.rates.actuators_hz)?;
-    let start_ns = samples::now_ns();
-    let mut last_seq: Option<u64> = None;
-    // Auto-arm is a standing request, granted at the first tick the pre-arm check passes (the
-    // ESCs need a moment to report); an operator's request is checked at its tick only.
-    let mut auto_arm_pending = cfg.run.auto_arm;
-    let mut last_refusal: Option<u32> = None;
-    let mut last_state: Option<StateEstimate> = None;
-    let mut last_foreign_report_ns: Option<u64> = None;
-    let mut error: Option<anyhow::Error> = None;
-    let mut hp = ctx.health_publisher()?;
-    /// ESCs get this long to report before a missing status counts as lost (ns).
-    const ESC_GRACE_NS: u64 = 1_000_000_000;
-    lp.run_with_health(
-        |tick| {
-            let now = tick.wake_ns;
-            if let Ok(msg) = rt_rx.try_recv() {
-                ctx.event(
-                    EventLevel::Info,
-                    samples::event_code::NODE_START,
-                    &format!("actuators Tic thread: {msg}"),
-                );
-            }
-            let mut operator_arm = false;
-            let _ = op_sub.drain(|op| match op.command {
-                operator_code::ARM => operator_arm = true,
-                operator_code::DISARM => {
-                    auto_arm_pending = false;
-                    safety.disarm();
-                }
-                _ => {}
-            });
-            if let Ok(Some(s)) = state_sub.latest() {
-                last_state = Some(s);
-            }
-            if let Err(e) = esc.tick(now) {
-                error = Some(e.into());
-                return ControlFlow::Break(());
-            }
-            let esc_health = esc.esc_health(now);
-            if now.saturating_sub(start_ns) > ESC_GRACE_NS {
-                for (m, h) in esc_health.iter().enumerate() {
-                    if !h.is_alive() {
-                        safety.fault(now, FailsafeReason::EscLost { motor: m as u8 + 1 });
-                    }
-                }
-            }
-            let tics = shared.lock().map(|s| *s).unwrap_or_default();
-            if val {
-                for (a, f) in tics.faulted.iter().enumerate() {
-                    if *f {
-                        safety.fault(now, FailsafeReason::TicFault { arm: a as u8 + 1 });
-                    }
-                }
-            }
-            if (operator_arm || auto_arm_pending) && safety.state() != SafetyState::Armed {
-                let pre = PreArm {
-                    esc_alive: esc_health.map(|h| h.is_alive()),
-                    state_age_ns: last_state.map(|s| now.saturating_sub(s.timestamp_ns)),
-                    state_limit_ns: STATE_STALE_NS,
-                    tics: val.then(|| {
-                        std::array::from_fn(|i| (tics.faulted[i], tics.operation_state[i]))
-                    }),
-                    mass_kg,
-                    max_liftable_kg,
-                    w_max_rad_s: cfg.plant.omega_max_rad_s,
-                };
-                match pre_arm_check(&pre) {
-                    Ok(()) => {
-                        safety.arm(now);
-                        auto_arm_pending = false;
-                        last_refusal = None;
-                    }
-                    Err(r) => {
-                        // The operator hears every refusal; auto-arm tells each new reason once.
-                        if operator_arm || last_refusal != Some(r.code()) {
-                            let text = if operator_arm {
-                                format!("arming refused: {r}")
-                            } else {
-                                format!("auto-arm waiting: {r}")
-                            };
-                            ctx.event(EventLevel::Warn, samples::event_code::ARM_REFUSED, &text);
-                        }
-                        last_refusal = Some(r.code());
-                    }
-                }
-            }
-            // Only a command stamped after the arming instant reaches the ESCs: never the
-            // last one a dead or stopped controller left behind.
-            let cmd = cmd_sub.latest().ok().flatten().or(cmd_sub.last().copied());
-            // Only the control node this run's supervisor started may command (see
-            // crate::supervision); anything else counts as no command at all.
-            let cmd = cmd.filter(|c| guard.admits(c));
-            if last_foreign_report_ns.is_none_or(|t| now.saturating_sub(t) >= 1_000_000_000)
-                && let Some(n) = guard.take_unreported()
-            {
-                last_foreign_report_ns = Some(now);
-                ctx.event(
-                    EventLevel::Error,
-                    samples::event_code::FOREIGN_COMMAND,
-                    &format!("refused {n} commands not from this run's control node"),
-                );
-            }
-            let current = cmd.filter(|c| safety.passes(c.timestamp_ns));
-            if let Some(c) = &current
-                && last_seq != Some(c.sequence)
-            {
-                last_seq = Some(c.sequence);
-                safety.command_received(now);
-            }
-            let (w, l) =
-                current.map_or(([0.0; 4], [neutral; 4]), |c| (c.rotor_speed_rad_s, c.arm_m));
-            let out = safety.output(now, &w, &l);
-            if let Err(e) = esc.set_speeds(out.rotor_speed_rad_s, now) {
-                error = Some(e.into());
-                return ControlFlow::Break(());
-            }
-            if let Ok(mut s) = shared.lock() {
-                s.targets_m = out.arm_m;
-            }
-            for ev in safety.take_events() {
-                let (level, text) = match ev {
-                    SafetyEvent::Armed => (EventLevel::Info, "armed".to_string()),
-                    SafetyEvent::Disarmed => (EventLevel::Info, "disarmed".to_string()),
-                    SafetyEvent::Failsafe(r) => (EventLevel::Error, format!("failsafe: {r}")),
-                };
-                let code = match ev {
-                    SafetyEvent::Failsafe(_) => samples::event_code::FAILSAFE,
-                    SafetyEvent::Armed => samples::event_code::ARMED,
-                    SafetyEvent::Disarmed => samples::event_code::DISARMED,
-                };
-                ctx.event(level, code, &text);
-            }
-            let statuses = esc.esc_statuses();
-            let mut fb = ActuatorFeedback {
-                arm_m: tics.measured_m,
-                armed: u8::from(out.armed),
-                failsafe_count: safety.failsafes(),
-                foreign_commands: guard.refused(),
-                ..ActuatorFeedback::default()
-            };
-            for m in 0..4 {
-                if let Some(t) = &statuses[m] {
-                    fb.rotor_speed_rad_s[m] = t.speed_rad_s();
-                    fb.esc[m].rpm = f64::from(t.rpm);
-                    fb.esc[m].voltage_v = f64::from(t.voltage_v);
-                    fb.esc[m].current_a = f64::from(t.current_a);
-                    fb.esc[m].temperature_k = f64::from(t.temperature_k);
-                    fb.esc[m].error_count = t.error_count;
-                }
-                fb.esc[m].lost = u8::from(!esc_health[m].is_alive());
-                fb.tic[m].operation_state = tics.operation_state[m];
-                fb.tic[m].error_bits = tics.error_bits[m];
-                fb.tic[m].lost = u8::from(tics.failures[m] >= TIC_FAILURES_FOR_FAULT);
-            }
-            if let SafetyState::Failsafe { reason, .. } = safety.state() {
-                fb.failsafe = 1;
-                fb.failsafe_reason = match reason {
-                    FailsafeReason::CommandTimeout => samples::failsafe_reason::COMMAND_STALE,
-                    FailsafeReason::EscLost { .. } => samples::failsafe_reason::ESC_LOST,
-                    FailsafeReason::TicFault { .. } => samples::failsafe_reason::DEVICE_ERROR,
-                    FailsafeReason::Operator => samples::failsafe_reason::OPERATOR,
-                };
-            }
-            let _ = fb_pub.publish_stamped(fb);
-            ControlFlow::Continue(())
-        },
-        |h| hp.publish(h),
-    )?;
-    // Whatever happened, leave the rotors stopped.
-    let _ = esc.disarm(samples::now_ns());
-    ctx.stop.store(true, Ordering::SeqCst);
-    if let Some(h) = tic_handle {
-        match h.join() {
-            Ok(r) => r?,
-            Err(_) => anyhow::bail!("the Tic thread panicked"),
-        }
-    }
-    error.map_or(Ok(()), Err)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::ValueEnum;
 
-    /// A late 100 Hz loop that skips slots so that it never runs a multiple of 20 still sends
-    /// an unchanged target at least every `TIC_RESEND_NS`, well inside the Tic's 1 s command
-    /// timeout; a changed target goes out at once; a NaN target never.
+    /// The table and the enum agree: each variant indexes its own row, the keys are the names
+    /// clap parses for `valhil node <name>`, the ids are distinct and name the `health/<key>`
+    /// stream.
     #[test]
-    fn tic_targets_are_resent_on_time_not_on_slots() {
-        let period_ns = 10_000_000;
-        let mut r = TargetResend::new();
-        let mut sends = Vec::new();
-        // Slots 1, 4, 7, ...: every third slot, none a multiple of 20 before slot 40.
-        for index in (1..40u64).step_by(3) {
-            let now = index * period_ns;
-            if r.due(0, 0.2, now) {
-                r.sent(0, 0.2, now);
-                sends.push(index);
+    fn the_table_of_nodes_matches_the_node_names() {
+        for (i, spec) in NODES.iter().enumerate() {
+            assert_eq!(spec.name as usize, i, "{spec:?}");
+            assert_eq!(NodeName::ALL[i], spec.name);
+            assert_eq!(spec.name.spec(), spec);
+            assert_eq!(NodeName::from_key(spec.key), Some(spec.name));
+            let clap_name = spec.name.to_possible_value().unwrap();
+            assert_eq!(clap_name.get_name(), spec.key);
+            assert_eq!(
+                Stream::Health(spec.id).name(),
+                format!("health/{}", spec.key)
+            );
+            assert_eq!(spec.id.name(), spec.key);
+        }
+        assert_eq!(NodeName::value_variants().len(), NODES.len());
+        assert_eq!(NodeName::from_key("logger"), None);
+    }
+
+    /// Every stream a node reads is published by exactly one node of the table, except the
+    /// operator's commands, which come from `valhil arm`/`disarm`.
+    #[test]
+    fn every_input_stream_has_one_producer() {
+        for spec in &NODES {
+            for input in spec.inputs {
+                let producers = NODES.iter().filter(|p| p.outputs.contains(input)).count();
+                let expected = usize::from(*input != Stream::Operator);
+                assert_eq!(producers, expected, "{} reads {input}", spec.key);
             }
         }
-        assert_eq!(sends, [1, 22]);
-        let now = 40 * period_ns;
-        assert!(!r.due(0, 0.2, now));
-        assert!(r.due(0, 0.21, now));
-        assert!(!r.due(1, f64::NAN, now));
-        assert!(r.due(1, 0.2, now));
+    }
+
+    /// The default rates of the config are the table's.
+    #[test]
+    fn default_rates_come_from_the_table() {
+        let rates = crate::config::RatesConfig::default();
+        for spec in &NODES {
+            assert_eq!(rates.hz(spec.name), spec.default_rate_hz, "{}", spec.key);
+        }
     }
 }

@@ -204,7 +204,7 @@ pub const TIC_OPERATION_NORMAL: u8 = 10;
 /// failure is the refusal.
 ///
 /// ```
-/// use valhil_core::nodes::safety::{ArmRefusal, PreArm, pre_arm_check};
+/// use valhil_core::nodes::actuators::safety::{ArmRefusal, PreArm, pre_arm_check};
 /// let ok = PreArm {
 ///     esc_alive: [true; 4], state_age_ns: Some(5_000_000), state_limit_ns: 100_000_000,
 ///     tics: Some([(false, 10); 4]), mass_kg: 3.37, max_liftable_kg: 3.374, w_max_rad_s: 500.0,
@@ -273,7 +273,7 @@ pub struct Output {
 /// The safety state machine.
 ///
 /// ```
-/// use valhil_core::nodes::safety::{Safety, SafetyState};
+/// use valhil_core::nodes::actuators::safety::{Safety, SafetyState};
 /// let mut s = Safety::new(50_000_000, 0.25); // 50 ms watchdog, neutral arm 0.25 m
 /// s.arm(0);
 /// s.command_received(1_000_000);

@@ -1,0 +1,583 @@
+//! The actuators node: arming, the command watchdog and failsafe ([`safety`]), the DroneCAN
+//! ESC commands on the bus and the arm targets of the Tic boards ([`tic`]), and the
+//! `feedback` of what the devices report.
+
+pub mod safety;
+pub mod tic;
+
+use anyhow::Result;
+use valhil_drivers::can::CanBus;
+use valhil_drivers::esc::EscDriver;
+use valhil_plant::params::Airframe;
+
+use crate::config::Config;
+use crate::ipc::samples::{
+    self, ActuatorCommand, ActuatorFeedback, EventLevel, OperatorCommand, StateEstimate,
+    operator_code,
+};
+use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream};
+use crate::nodes::{
+    EventSink, Node, NodeContext, NodeName, Ports, ProcessBus, STATE_STALE_NS,
+    max_liftable_mass_kg, run_mass_kg,
+};
+use crate::rtloop::Tick;
+use crate::supervision::CommandGuard;
+use safety::{FailsafeReason, PreArm, Safety, SafetyEvent, SafetyState, pre_arm_check};
+use tic::{TIC_FAILURES_FOR_FAULT, TicLink, TicThread};
+
+/// ESCs get this long after the start to report before a missing status counts as lost (ns).
+pub const ESC_GRACE_NS: u64 = 1_000_000_000;
+
+/// Refused foreign commands are reported at most this often (ns).
+const FOREIGN_REPORT_NS: u64 = 1_000_000_000;
+
+/// What the actuators node is built with.
+pub struct ActuatorsDevices<B, T> {
+    /// Its participant on the bus (the ESCs).
+    pub bus: B,
+    /// The Tic boards of the arms.
+    pub tics: T,
+    /// Which commands may reach the ESCs (see [`crate::supervision`]).
+    pub guard: CommandGuard,
+}
+
+/// What one actuators tick reads.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ActuatorsInput {
+    /// The operator's commands that arrived since the last tick, oldest first.
+    pub operator: Vec<OperatorCommand>,
+    /// The newest actuator command ever received, however old (the safety state machine
+    /// decides whether it may pass).
+    pub command: Option<ActuatorCommand>,
+    /// The newest state estimate that arrived since the last tick (for the pre-arm check).
+    pub state: Option<StateEstimate>,
+}
+
+/// Arming, watchdog and failsafe between the commands and the devices.
+pub struct ActuatorsNode<B: CanBus, T: TicLink> {
+    esc: EscDriver<B>,
+    tics: T,
+    guard: CommandGuard,
+    safety: Safety,
+    neutral_m: f64,
+    mass_kg: f64,
+    max_liftable_kg: f64,
+    w_max_rad_s: f64,
+    val: bool,
+    start_ns: u64,
+    last_seq: Option<u64>,
+    /// Auto-arm is a standing request, granted at the first tick the pre-arm check passes (the
+    /// ESCs need a moment to report); an operator's request is checked at its tick only.
+    auto_arm_pending: bool,
+    last_refusal: Option<u32>,
+    last_state: Option<StateEstimate>,
+    last_foreign_report_ns: Option<u64>,
+}
+
+impl<B: CanBus, T: TicLink> ActuatorsNode<B, T> {
+    /// The safety state machine (for tests and inspection).
+    pub fn safety(&self) -> &Safety {
+        &self.safety
+    }
+
+    /// The ESC driver (for tests and inspection).
+    pub fn esc(&self) -> &EscDriver<B> {
+        &self.esc
+    }
+}
+
+impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
+    const NAME: NodeName = NodeName::Actuators;
+    type Devices = ActuatorsDevices<B, T>;
+    type Input = ActuatorsInput;
+    type Output = ActuatorFeedback;
+
+    fn new(cfg: &Config, devices: ActuatorsDevices<B, T>) -> Result<Self> {
+        let neutral_m = cfg.plant.arms.nominal_m();
+        let watchdog_ns = (cfg.run.watchdog_timeout_s * 1e9) as u64;
+        Ok(Self {
+            esc: EscDriver::new(devices.bus, cfg.run.esc.clone())?,
+            tics: devices.tics,
+            guard: devices.guard,
+            safety: Safety::new(watchdog_ns, neutral_m)
+                .with_max_rotor_speed(cfg.plant.omega_max_rad_s),
+            neutral_m,
+            mass_kg: run_mass_kg(cfg),
+            max_liftable_kg: max_liftable_mass_kg(&cfg.plant),
+            w_max_rad_s: cfg.plant.omega_max_rad_s,
+            val: cfg.run.airframe == Airframe::Val,
+            start_ns: 0,
+            last_seq: None,
+            auto_arm_pending: cfg.run.auto_arm,
+            last_refusal: None,
+            last_state: None,
+            last_foreign_report_ns: None,
+        })
+    }
+
+    fn start(&mut self, now_ns: u64, _: &mut dyn EventSink) -> Result<()> {
+        self.start_ns = now_ns;
+        Ok(())
+    }
+
+    fn tick(
+        &mut self,
+        tick: &Tick,
+        input: ActuatorsInput,
+        events: &mut dyn EventSink,
+    ) -> Result<ActuatorFeedback> {
+        let now = tick.wake_ns;
+        if let Some(msg) = self.tics.take_report() {
+            events.event(
+                EventLevel::Info,
+                samples::event_code::NODE_START,
+                &format!("actuators Tic thread: {msg}"),
+            );
+        }
+        let mut operator_arm = false;
+        for op in &input.operator {
+            match op.command {
+                operator_code::ARM => operator_arm = true,
+                operator_code::DISARM => {
+                    self.auto_arm_pending = false;
+                    self.safety.disarm();
+                }
+                _ => {}
+            }
+        }
+        if let Some(s) = input.state {
+            self.last_state = Some(s);
+        }
+        self.esc.tick(now)?;
+        let esc_health = self.esc.esc_health(now);
+        if now.saturating_sub(self.start_ns) > ESC_GRACE_NS {
+            for (m, h) in esc_health.iter().enumerate() {
+                if !h.is_alive() {
+                    self.safety
+                        .fault(now, FailsafeReason::EscLost { motor: m as u8 + 1 });
+                }
+            }
+        }
+        let tics = self.tics.snapshot();
+        if self.val {
+            for (a, f) in tics.faulted.iter().enumerate() {
+                if *f {
+                    self.safety
+                        .fault(now, FailsafeReason::TicFault { arm: a as u8 + 1 });
+                }
+            }
+        }
+        if (operator_arm || self.auto_arm_pending) && self.safety.state() != SafetyState::Armed {
+            let pre = PreArm {
+                esc_alive: esc_health.map(|h| h.is_alive()),
+                state_age_ns: self.last_state.map(|s| now.saturating_sub(s.timestamp_ns)),
+                state_limit_ns: STATE_STALE_NS,
+                tics: self
+                    .val
+                    .then(|| std::array::from_fn(|i| (tics.faulted[i], tics.operation_state[i]))),
+                mass_kg: self.mass_kg,
+                max_liftable_kg: self.max_liftable_kg,
+                w_max_rad_s: self.w_max_rad_s,
+            };
+            match pre_arm_check(&pre) {
+                Ok(()) => {
+                    self.safety.arm(now);
+                    self.auto_arm_pending = false;
+                    self.last_refusal = None;
+                }
+                Err(r) => {
+                    // The operator hears every refusal; auto-arm tells each new reason once.
+                    if operator_arm || self.last_refusal != Some(r.code()) {
+                        let text = if operator_arm {
+                            format!("arming refused: {r}")
+                        } else {
+                            format!("auto-arm waiting: {r}")
+                        };
+                        events.event(EventLevel::Warn, samples::event_code::ARM_REFUSED, &text);
+                    }
+                    self.last_refusal = Some(r.code());
+                }
+            }
+        }
+        // Only the control node this run's supervisor started may command (see
+        // crate::supervision); anything else counts as no command at all.
+        let cmd = input.command.filter(|c| self.guard.admits(c));
+        if self
+            .last_foreign_report_ns
+            .is_none_or(|t| now.saturating_sub(t) >= FOREIGN_REPORT_NS)
+            && let Some(n) = self.guard.take_unreported()
+        {
+            self.last_foreign_report_ns = Some(now);
+            events.event(
+                EventLevel::Error,
+                samples::event_code::FOREIGN_COMMAND,
+                &format!("refused {n} commands not from this run's control node"),
+            );
+        }
+        // Only a command stamped after the arming instant reaches the ESCs: never the last one
+        // a dead or stopped controller left behind.
+        let current = cmd.filter(|c| self.safety.passes(c.timestamp_ns));
+        if let Some(c) = &current
+            && self.last_seq != Some(c.sequence)
+        {
+            self.last_seq = Some(c.sequence);
+            self.safety.command_received(now);
+        }
+        let (w, l) = current.map_or(([0.0; 4], [self.neutral_m; 4]), |c| {
+            (c.rotor_speed_rad_s, c.arm_m)
+        });
+        let out = self.safety.output(now, &w, &l);
+        self.esc.set_speeds(out.rotor_speed_rad_s, now)?;
+        self.tics.set_targets_m(out.arm_m);
+        for ev in self.safety.take_events() {
+            let (level, code, text) = match ev {
+                SafetyEvent::Armed => (
+                    EventLevel::Info,
+                    samples::event_code::ARMED,
+                    "armed".to_string(),
+                ),
+                SafetyEvent::Disarmed => (
+                    EventLevel::Info,
+                    samples::event_code::DISARMED,
+                    "disarmed".to_string(),
+                ),
+                SafetyEvent::Failsafe(r) => (
+                    EventLevel::Error,
+                    samples::event_code::FAILSAFE,
+                    format!("failsafe: {r}"),
+                ),
+            };
+            events.event(level, code, &text);
+        }
+        let statuses = self.esc.esc_statuses();
+        let mut fb = ActuatorFeedback {
+            arm_m: tics.measured_m,
+            armed: u8::from(out.armed),
+            failsafe_count: self.safety.failsafes(),
+            foreign_commands: self.guard.refused(),
+            ..ActuatorFeedback::default()
+        };
+        for m in 0..4 {
+            if let Some(t) = &statuses[m] {
+                fb.rotor_speed_rad_s[m] = t.speed_rad_s();
+                fb.esc[m].rpm = f64::from(t.rpm);
+                fb.esc[m].voltage_v = f64::from(t.voltage_v);
+                fb.esc[m].current_a = f64::from(t.current_a);
+                fb.esc[m].temperature_k = f64::from(t.temperature_k);
+                fb.esc[m].error_count = t.error_count;
+            }
+            fb.esc[m].lost = u8::from(!esc_health[m].is_alive());
+            fb.tic[m].operation_state = tics.operation_state[m];
+            fb.tic[m].error_bits = tics.error_bits[m];
+            fb.tic[m].lost = u8::from(tics.failures[m] >= TIC_FAILURES_FOR_FAULT);
+        }
+        if let SafetyState::Failsafe { reason, .. } = self.safety.state() {
+            fb.failsafe = 1;
+            fb.failsafe_reason = match reason {
+                FailsafeReason::CommandTimeout => samples::failsafe_reason::COMMAND_STALE,
+                FailsafeReason::EscLost { .. } => samples::failsafe_reason::ESC_LOST,
+                FailsafeReason::TicFault { .. } => samples::failsafe_reason::DEVICE_ERROR,
+                FailsafeReason::Operator => samples::failsafe_reason::OPERATOR,
+            };
+        }
+        Ok(fb)
+    }
+
+    /// Whatever happened, leaves the rotors stopped, then stops the Tic boards (arms to
+    /// neutral).
+    fn stop(&mut self, now_ns: u64, _: &mut dyn EventSink) -> Result<()> {
+        let _ = self.esc.disarm(now_ns);
+        self.tics.shutdown()
+    }
+}
+
+/// The actuators node's streams: it reads `command`, `operator` and `state` and publishes
+/// `feedback`.
+pub struct ActuatorsPorts {
+    command: SampleSubscriber<ActuatorCommand>,
+    operator: SampleSubscriber<OperatorCommand>,
+    state: SampleSubscriber<StateEstimate>,
+    feedback: SamplePublisher<ActuatorFeedback>,
+}
+
+impl<B: CanBus, T: TicLink> Ports<ActuatorsNode<B, T>> for ActuatorsPorts {
+    fn read(&mut self) -> ActuatorsInput {
+        let mut operator = Vec::new();
+        let _ = self.operator.drain(|op| operator.push(*op));
+        let command = self.command.latest().ok().flatten();
+        ActuatorsInput {
+            operator,
+            command: command.or(self.command.last().copied()),
+            state: self.state.latest().ok().flatten(),
+        }
+    }
+
+    fn write(&mut self, output: &ActuatorFeedback) {
+        let _ = self.feedback.publish_stamped(*output);
+    }
+}
+
+/// The actuators node of a process: on its bus participant, with its Tic thread.
+pub type ProcessActuators = ActuatorsNode<ProcessBus, TicThread>;
+
+/// Opens the actuators node's bus participant, starts its Tic thread (VAL: on `run.tic.ports`,
+/// where `emulated` means `tic_port`, the plant's pty) and opens its streams (for
+/// [`crate::nodes::run`]).
+pub fn open(
+    ctx: &mut NodeContext,
+    tic_port: Option<String>,
+) -> Result<(ProcessActuators, ActuatorsPorts)> {
+    let cfg = &ctx.cfg;
+    let bus = ctx.bus()?;
+    let s = &ctx.services;
+    let ports = ActuatorsPorts {
+        command: s.subscriber::<ActuatorCommand>(Stream::Command)?,
+        operator: s.subscriber::<OperatorCommand>(Stream::Operator)?,
+        feedback: s.publisher::<ActuatorFeedback>(Stream::Feedback)?,
+        state: s.subscriber::<StateEstimate>(Stream::State)?,
+    };
+    let neutral_m = cfg.plant.arms.nominal_m();
+    let guard = CommandGuard::from_env()?;
+    let tics = if cfg.run.airframe == Airframe::Val {
+        let port_paths: Vec<String> = cfg
+            .run
+            .tic
+            .ports
+            .iter()
+            .map(|p| {
+                if p == "emulated" {
+                    tic_port.clone().unwrap_or_default()
+                } else {
+                    p.clone()
+                }
+            })
+            .collect();
+        anyhow::ensure!(
+            port_paths.iter().all(|p| !p.is_empty()),
+            "config key run.tic.ports says `emulated`, but no pty was given (run through `valhil run`, or pass --tic-port)"
+        );
+        TicThread::spawn(cfg, &port_paths, neutral_m)?
+    } else {
+        TicThread::idle(neutral_m)
+    };
+    let node = ActuatorsNode::new(cfg, ActuatorsDevices { bus, tics, guard })?;
+    Ok((node, ports))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tic::TicSnapshot;
+    use valhil_drivers::can::loopback::{LoopbackBus, LoopbackParticipant};
+    use valhil_drivers::emulated::escs::EmulatedEscs;
+
+    /// Tic boards that are always ready and hold whatever target they were given.
+    struct ReadyTics(TicSnapshot);
+
+    impl TicLink for ReadyTics {
+        fn snapshot(&self) -> TicSnapshot {
+            self.0
+        }
+        fn set_targets_m(&mut self, targets_m: [f64; 4]) {
+            self.0.targets_m = targets_m;
+            self.0.measured_m = targets_m;
+        }
+    }
+
+    /// The actuators node on an in-process bus, with emulated ESCs on the other end.
+    struct Bench {
+        node: ActuatorsNode<LoopbackParticipant, ReadyTics>,
+        escs: EmulatedEscs,
+        esc_bus: LoopbackParticipant,
+        events: Vec<(EventLevel, u32, String)>,
+        index: u64,
+    }
+
+    const T0: u64 = 1_000_000_000;
+    const PERIOD: u64 = 2_500_000;
+
+    impl Bench {
+        fn new() -> Self {
+            let cfg = Config::default();
+            let hub = LoopbackBus::new("actuators-test", 1024);
+            let bus = hub.participant();
+            let esc_bus = hub.participant();
+            let neutral = cfg.plant.arms.nominal_m();
+            let tics = ReadyTics(TicSnapshot {
+                targets_m: [neutral; 4],
+                measured_m: [neutral; 4],
+                operation_state: [safety::TIC_OPERATION_NORMAL; 4],
+                ..TicSnapshot::default()
+            });
+            let devices = ActuatorsDevices {
+                bus,
+                tics,
+                guard: CommandGuard::new(None),
+            };
+            let mut node = ActuatorsNode::new(&cfg, devices).unwrap();
+            let mut events = Vec::new();
+            node.start(T0, &mut events).unwrap();
+            Self {
+                node,
+                escs: EmulatedEscs::new(cfg.run.emulated_esc.clone()).unwrap(),
+                esc_bus,
+                events,
+                index: 0,
+            }
+        }
+
+        fn now(&self) -> u64 {
+            T0 + self.index * PERIOD
+        }
+
+        /// One actuators tick, then the ESCs answer on the bus.
+        fn tick(&mut self, input: ActuatorsInput) -> ActuatorFeedback {
+            let now = self.now();
+            let tick = Tick {
+                index: self.index,
+                seq: self.index,
+                deadline_ns: now,
+                wake_ns: now,
+                skipped: 0,
+                period_ns: PERIOD,
+                start_ns: T0,
+            };
+            let fb = self.node.tick(&tick, input, &mut self.events).unwrap();
+            self.escs.poll(&mut self.esc_bus, now).unwrap();
+            self.index += 1;
+            fb
+        }
+
+        fn state(&self) -> StateEstimate {
+            StateEstimate {
+                timestamp_ns: self.now(),
+                ..StateEstimate::default()
+            }
+        }
+
+        fn events_with(&self, code: u32) -> usize {
+            self.events.iter().filter(|e| e.1 == code).count()
+        }
+    }
+
+    fn command(sequence: u64, stamped_ns: u64) -> ActuatorCommand {
+        ActuatorCommand {
+            sequence,
+            timestamp_ns: stamped_ns,
+            rotor_speed_rad_s: [300.0; 4],
+            ..ActuatorCommand::default()
+        }
+    }
+
+    fn arm() -> Vec<OperatorCommand> {
+        vec![OperatorCommand {
+            command: operator_code::ARM,
+            ..OperatorCommand::default()
+        }]
+    }
+
+    /// With a test-double bus and Tic boards, no process and no iceoryx2: an arming request
+    /// before the ESCs report is refused; once armed, a command stamped before the arming
+    /// instant never reaches the ESCs, and one stamped after it does.
+    #[test]
+    fn commands_stamped_before_arming_never_reach_the_escs() {
+        let mut b = Bench::new();
+        // Before any ESC status: refused, with the reason.
+        let state = b.state();
+        let fb = b.tick(ActuatorsInput {
+            operator: arm(),
+            command: None,
+            state: Some(state),
+        });
+        assert_eq!(fb.armed, 0);
+        assert_eq!(b.events_with(samples::event_code::ARM_REFUSED), 1);
+        assert!(
+            b.events[0].2.contains("ESC of motor 1 lost"),
+            "{:?}",
+            b.events
+        );
+        // A command stamped now, while disarmed; the ESCs report over 100 ms.
+        let old = command(1, b.now());
+        for _ in 0..40 {
+            let state = b.state();
+            let fb = b.tick(ActuatorsInput {
+                command: Some(old),
+                state: Some(state),
+                ..ActuatorsInput::default()
+            });
+            assert_eq!(fb.armed, 0);
+        }
+        assert_eq!(b.escs.commanded_rad_s(b.now()), [0.0; 4]);
+        // Armed now, the old command is still the newest: it must not pass.
+        let armed_at = b.now();
+        let state = b.state();
+        b.tick(ActuatorsInput {
+            operator: arm(),
+            command: Some(old),
+            state: Some(state),
+        });
+        assert_eq!(b.node.safety().state(), SafetyState::Armed);
+        assert_eq!(b.events_with(samples::event_code::ARMED), 1);
+        for _ in 0..8 {
+            b.tick(ActuatorsInput {
+                command: Some(old),
+                ..ActuatorsInput::default()
+            });
+            assert_eq!(b.escs.commanded_rad_s(b.now()), [0.0; 4]);
+        }
+        assert_eq!(
+            b.node.safety().state(),
+            SafetyState::Armed,
+            "{:?}",
+            b.events
+        );
+        // A command stamped after the arming instant passes.
+        let fresh = command(2, armed_at + 1);
+        for _ in 0..4 {
+            let fb = b.tick(ActuatorsInput {
+                command: Some(fresh),
+                ..ActuatorsInput::default()
+            });
+            assert_eq!(fb.armed, 1);
+        }
+        for w in b.escs.commanded_rad_s(b.now()) {
+            assert!((w - 300.0).abs() < 0.2, "{w}");
+        }
+        assert_eq!(
+            b.events_with(samples::event_code::FAILSAFE),
+            0,
+            "{:?}",
+            b.events
+        );
+    }
+
+    /// Armed with no fresh command, the watchdog trips: failsafe, reported in the feedback
+    /// and as an event; the rotors stay stopped.
+    #[test]
+    fn no_fresh_command_after_arming_is_a_failsafe() {
+        let mut b = Bench::new();
+        for _ in 0..40 {
+            let state = b.state();
+            b.tick(ActuatorsInput {
+                state: Some(state),
+                ..ActuatorsInput::default()
+            });
+        }
+        let state = b.state();
+        b.tick(ActuatorsInput {
+            operator: arm(),
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(b.node.safety().state(), SafetyState::Armed);
+        // 50 ms watchdog at 2.5 ms a tick.
+        let mut fb = ActuatorFeedback::default();
+        for _ in 0..25 {
+            fb = b.tick(ActuatorsInput::default());
+        }
+        assert_eq!(fb.failsafe, 1);
+        assert_eq!(fb.failsafe_reason, samples::failsafe_reason::COMMAND_STALE);
+        assert_eq!(b.events_with(samples::event_code::FAILSAFE), 1);
+        assert_eq!(b.escs.commanded_rad_s(b.now()), [0.0; 4]);
+    }
+}

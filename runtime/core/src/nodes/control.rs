@@ -1,0 +1,329 @@
+//! The control node: the mission, the cascades and the mixer of the configured airframe, from
+//! the state estimate to the actuator command.
+
+use anyhow::Result;
+use nalgebra::Vector3;
+use valhil_controllers::cascade::{FlightController, Setpoint, StateEstimate as CtlState};
+use valhil_controllers::mission::Mission;
+
+use crate::config::{Config, controller_airframe, vehicle_constants};
+use crate::ipc::samples::{self, ActuatorCommand, ActuatorFeedback, SetpointSample, StateEstimate};
+use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream};
+use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, STATE_STALE_NS, run_mass_kg};
+use crate::rtloop::Tick;
+
+/// Who the control node is to the actuators (see [`crate::supervision`]): the incarnation and
+/// token it stamps into its commands; `(0, 0)` when not started by `valhil run`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ControlIdentity {
+    /// This process's incarnation (1, 2, ... per restart).
+    pub incarnation: u64,
+    /// The token the actuators check it with.
+    pub token: u64,
+}
+
+/// What one control tick reads: the newest sample of each input that arrived since the last
+/// tick (`None`: nothing new).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ControlInput {
+    /// From `state`.
+    pub state: Option<StateEstimate>,
+    /// From `feedback`.
+    pub feedback: Option<ActuatorFeedback>,
+}
+
+/// What one control tick publishes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlOutput {
+    /// To `command`.
+    pub command: ActuatorCommand,
+    /// To `setpoint`.
+    pub setpoint: SetpointSample,
+}
+
+fn to_ctl_state(s: &StateEstimate) -> CtlState {
+    CtlState {
+        position_m: Vector3::from(s.position_m),
+        velocity_m_s: Vector3::from(s.velocity_m_s),
+        euler_rad: Vector3::from(s.attitude_rad),
+        euler_rate_rad_s: Vector3::from(s.rates_rad_s),
+    }
+}
+
+/// The mission and the flight controller. It commands nothing until a state estimate at most
+/// [`STATE_STALE_NS`] old is at hand; the mission (and the integrators) start when the
+/// actuators' feedback first reports armed; before that the setpoint holds the estimated
+/// position.
+#[derive(Debug)]
+pub struct ControlNode {
+    fc: FlightController,
+    mission: Mission,
+    dt_s: f64,
+    identity: ControlIdentity,
+    last_state: Option<StateEstimate>,
+    armed: bool,
+    mission_start_ns: Option<u64>,
+}
+
+impl Node for ControlNode {
+    const NAME: NodeName = NodeName::Control;
+    type Devices = ControlIdentity;
+    type Input = ControlInput;
+    /// `None` while no fresh state estimate is at hand.
+    type Output = Option<ControlOutput>;
+
+    fn new(cfg: &Config, identity: ControlIdentity) -> Result<Self> {
+        let mut params = cfg.plant.clone();
+        params.mass_kg = run_mass_kg(cfg);
+        let fc = FlightController::new(
+            controller_airframe(cfg.run.airframe),
+            vehicle_constants(&params),
+            &cfg.control,
+        )?;
+        Ok(Self {
+            fc,
+            mission: Mission::new(cfg.mission.clone())?,
+            dt_s: 1.0 / cfg.run.rates.control_hz,
+            identity,
+            last_state: None,
+            armed: false,
+            mission_start_ns: None,
+        })
+    }
+
+    fn tick(
+        &mut self,
+        tick: &Tick,
+        input: ControlInput,
+        _: &mut dyn EventSink,
+    ) -> Result<Option<ControlOutput>> {
+        let now = tick.wake_ns;
+        if let Some(s) = input.state {
+            self.last_state = Some(s);
+        }
+        if let Some(f) = input.feedback {
+            let now_armed = f.armed != 0;
+            if now_armed && !self.armed {
+                // A new flight: the mission and the integrators start at arming.
+                self.fc.reset();
+                if self.mission_start_ns.is_none() {
+                    self.mission_start_ns = Some(now);
+                }
+            }
+            self.armed = now_armed;
+        }
+        let Some(state) = self.last_state else {
+            return Ok(None);
+        };
+        if now.saturating_sub(state.timestamp_ns) > STATE_STALE_NS {
+            return Ok(None);
+        }
+        let est = to_ctl_state(&state);
+        let started = self.mission_start_ns;
+        let t_s = started.map_or(0.0, |t0| now.saturating_sub(t0) as f64 * 1e-9);
+        let sp: Setpoint = if started.is_some() {
+            self.mission.update(t_s, &est)
+        } else {
+            Setpoint {
+                position_m: est.position_m,
+                ..Setpoint::default()
+            }
+        };
+        let out = self.fc.update(&est, &sp, self.dt_s);
+        let sat = &out.mix.saturation;
+        let command = ActuatorCommand {
+            rotor_speed_rad_s: out.mix.rotor_speed_rad_s,
+            arm_m: out.mix.arm_m,
+            state_sequence: state.sequence,
+            state_timestamp_ns: state.timestamp_ns,
+            armed: u8::from(self.armed),
+            motor_saturated: sat.motors.map(u8::from),
+            arm_saturated: sat.arms.map(u8::from),
+            thrust_saturated: u8::from(sat.thrust),
+            torque_saturated: sat.torque.map(u8::from),
+            incarnation: self.identity.incarnation,
+            incarnation_token: self.identity.token,
+            ..ActuatorCommand::default()
+        };
+        let setpoint = SetpointSample {
+            position_m: sp.position_m.into(),
+            velocity_m_s: sp.velocity_m_s.into(),
+            yaw_rad: sp.yaw_rad,
+            phase: if started.is_some() {
+                SetpointSample::phase_code(self.mission.phase())
+            } else {
+                samples::phase_code::TAKE_OFF
+            },
+            reached_altitude: u8::from(self.mission.reached_altitude()),
+            ..SetpointSample::default()
+        };
+        Ok(Some(ControlOutput { command, setpoint }))
+    }
+}
+
+/// The control node's streams: it reads `state` and `feedback` and publishes `command` and
+/// `setpoint`.
+pub struct ControlPorts {
+    state: SampleSubscriber<StateEstimate>,
+    feedback: SampleSubscriber<ActuatorFeedback>,
+    command: SamplePublisher<ActuatorCommand>,
+    setpoint: SamplePublisher<SetpointSample>,
+}
+
+impl Ports<ControlNode> for ControlPorts {
+    fn read(&mut self) -> ControlInput {
+        ControlInput {
+            state: self.state.latest().ok().flatten(),
+            feedback: self.feedback.latest().ok().flatten(),
+        }
+    }
+
+    fn write(&mut self, output: &Option<ControlOutput>) {
+        if let Some(o) = output {
+            let _ = self.command.publish_stamped(o.command);
+            let _ = self.setpoint.publish_stamped(o.setpoint);
+        }
+    }
+}
+
+/// Builds the control node with this process's identity and opens its streams (for
+/// [`crate::nodes::run`]).
+pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
+    let (incarnation, token) = crate::supervision::control_identity_from_env()?;
+    let node = ControlNode::new(&ctx.cfg, ControlIdentity { incarnation, token })?;
+    let s = &ctx.services;
+    let ports = ControlPorts {
+        state: s.subscriber::<StateEstimate>(Stream::State)?,
+        feedback: s.subscriber::<ActuatorFeedback>(Stream::Feedback)?,
+        command: s.publisher::<ActuatorCommand>(Stream::Command)?,
+        setpoint: s.publisher::<SetpointSample>(Stream::Setpoint)?,
+    };
+    Ok((node, ports))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tick_at(now_ns: u64) -> Tick {
+        Tick {
+            index: 0,
+            seq: 0,
+            deadline_ns: now_ns,
+            wake_ns: now_ns,
+            skipped: 0,
+            period_ns: 1_000_000,
+            start_ns: now_ns,
+        }
+    }
+
+    /// A config of the empty vehicle (2 kg), so hover is well below `w_max`.
+    fn config() -> Config {
+        let mut cfg = Config::default();
+        cfg.run.payload_kg = 0.0;
+        cfg
+    }
+
+    /// Hover speed of one rotor: `M g = 4 k_f w^2` (rad/s).
+    fn hover_rad_s(cfg: &Config) -> f64 {
+        let p = &cfg.plant;
+        (run_mass_kg(cfg) * p.gravity_m_s2 / (4.0 * p.thrust_coeff)).sqrt()
+    }
+
+    /// Fed a level state at rest, the disarmed control node holds the estimated position:
+    /// every rotor at the hover speed of the run's mass, the command echoing the state's
+    /// sequence and stamp; the setpoint is the estimate in the take-off phase.
+    #[test]
+    fn a_level_state_at_rest_commands_hover_at_the_estimate() {
+        let cfg = config();
+        let mut node = ControlNode::new(
+            &cfg,
+            ControlIdentity {
+                incarnation: 3,
+                token: 77,
+            },
+        )
+        .unwrap();
+        let mut events = Vec::new();
+        let now = 5_000_000_000;
+        let state = StateEstimate {
+            sequence: 41,
+            timestamp_ns: now - 2_000_000,
+            position_m: [1.0, 2.0, 3.0],
+            ..StateEstimate::default()
+        };
+        let input = ControlInput {
+            state: Some(state),
+            feedback: None,
+        };
+        let out = node
+            .tick(&tick_at(now), input, &mut events)
+            .unwrap()
+            .unwrap();
+        let w = hover_rad_s(&cfg);
+        for m in out.command.rotor_speed_rad_s {
+            assert!((m - w).abs() < 1e-6 * w, "{m} vs hover {w}");
+        }
+        assert_eq!(out.command.state_sequence, 41);
+        assert_eq!(out.command.state_timestamp_ns, now - 2_000_000);
+        assert_eq!(out.command.armed, 0);
+        assert_eq!(
+            (out.command.incarnation, out.command.incarnation_token),
+            (3, 77)
+        );
+        assert_eq!(out.setpoint.position_m, [1.0, 2.0, 3.0]);
+        assert_eq!(out.setpoint.phase, samples::phase_code::TAKE_OFF);
+        assert!(events.is_empty());
+    }
+
+    /// Armed on the ground, the mission starts: the take-off setpoint is above the vehicle, so
+    /// the rotors spin faster than hover. A state older than `STATE_STALE_NS` commands nothing.
+    #[test]
+    fn arming_starts_the_climb_and_a_stale_state_commands_nothing() {
+        let cfg = config();
+        let mut node = ControlNode::new(&cfg, ControlIdentity::default()).unwrap();
+        let mut events = Vec::new();
+        let t0 = 1_000_000_000;
+        let state = StateEstimate {
+            timestamp_ns: t0,
+            ..StateEstimate::default()
+        };
+        let armed = ActuatorFeedback {
+            armed: 1,
+            ..ActuatorFeedback::default()
+        };
+        let input = ControlInput {
+            state: Some(state),
+            feedback: Some(armed),
+        };
+        node.tick(&tick_at(t0), input, &mut events).unwrap();
+        // Half a second into the mission, on a fresh state still on the ground.
+        let t1 = t0 + 500_000_000;
+        let fresh = StateEstimate {
+            timestamp_ns: t1,
+            ..state
+        };
+        let input = ControlInput {
+            state: Some(fresh),
+            feedback: None,
+        };
+        let out = node
+            .tick(&tick_at(t1), input, &mut events)
+            .unwrap()
+            .unwrap();
+        assert_eq!(out.command.armed, 1);
+        assert!(out.setpoint.position_m[2] > 0.0, "{:?}", out.setpoint);
+        let w = hover_rad_s(&cfg);
+        assert!(
+            out.command.rotor_speed_rad_s.iter().all(|m| *m > w),
+            "{:?} vs hover {w}",
+            out.command.rotor_speed_rad_s
+        );
+        // Nothing new, and the last state is now too old.
+        let t2 = t1 + STATE_STALE_NS + 1;
+        let out = node
+            .tick(&tick_at(t2), ControlInput::default(), &mut events)
+            .unwrap();
+        assert_eq!(out, None);
+    }
+}

@@ -1,0 +1,263 @@
+//! The plant node (bench only): the simulated airframe in real time. It plays the ESCs, the
+//! AHRS and the GNSS on the bus and the Tic boards of the arms, and publishes the truth.
+
+use std::io::Write;
+
+use anyhow::{Context, Result};
+use nalgebra::Vector3;
+use valhil_drivers::can::CanBus;
+use valhil_drivers::emulated::escs::EmulatedEscs;
+use valhil_drivers::emulated::sensors::{EmulatedSensors, SensorTruth};
+use valhil_drivers::tic::bus::{TicBus, TicPtyEmulator};
+use valhil_drivers::tic::emulator::EmulatedTicConfig;
+use valhil_plant::params::PlantParams;
+use valhil_plant::{ActuatorDemand, Plant};
+
+use crate::config::{Config, TicConfig};
+use crate::ipc::samples::{self, EventLevel, PlantTruth};
+use crate::ipc::services::{SamplePublisher, Stream};
+use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, ProcessBus, run_mass_kg};
+use crate::rtloop::Tick;
+
+/// The plant's view of the Tic boards that move its arms: served once per tick, then asked
+/// where each arm is.
+pub trait ArmBoards {
+    /// Serves the boards' traffic and moves them up to `since_start_ns` after the node's start.
+    fn serve(&mut self, since_start_ns: u64) -> Result<()>;
+    /// Where arm `i` (0..4) is (m), or `None` when no board plays it.
+    fn arm_m(&self, i: usize) -> Option<f64>;
+}
+
+/// The emulated Tic boards on a pty (all four on one line), as `valhil run` wires them: the
+/// actuators node talks to [`PtyTicBoards::slave_path`].
+pub struct PtyTicBoards {
+    emu: TicPtyEmulator,
+    tic: TicConfig,
+}
+
+impl PtyTicBoards {
+    /// Four emulated boards behind a new pty.
+    pub fn new(tic: &TicConfig) -> Result<Self> {
+        let emu = TicPtyEmulator::new(TicBus::with_devices(4, EmulatedTicConfig::default()))
+            .context("creating the emulated Tic boards' pty")?;
+        Ok(Self {
+            emu,
+            tic: tic.clone(),
+        })
+    }
+
+    /// The pty the actuators node opens.
+    pub fn slave_path(&self) -> &std::path::Path {
+        self.emu.slave_path()
+    }
+}
+
+impl ArmBoards for PtyTicBoards {
+    fn serve(&mut self, since_start_ns: u64) -> Result<()> {
+        self.emu
+            .poll(since_start_ns)
+            .map(|_| ())
+            .context("serving the Tic pty")
+    }
+
+    fn arm_m(&self, i: usize) -> Option<f64> {
+        let t = &self.tic;
+        let d = *t.device_numbers.get(i)?;
+        let steps = self.emu.bus().board(d)?.current_position();
+        Some((f64::from(steps) - f64::from(t.zero_offset_steps)) / t.steps_per_m)
+    }
+}
+
+/// What the plant node is built with.
+pub struct PlantDevices<B, A> {
+    /// The participant the emulated ESCs use.
+    pub esc_bus: B,
+    /// The participant the emulated AHRS and GNSS use.
+    pub sensor_bus: B,
+    /// The arms' boards; `None` when `run.tic.ports` is not `emulated` (the arms stay at
+    /// nominal).
+    pub arms: Option<A>,
+}
+
+/// The simulated airframe, its emulated ESCs and sensors, one physics step per loop slot.
+pub struct PlantNode<B: CanBus, A: ArmBoards> {
+    plant: Plant,
+    params: PlantParams,
+    esc_bus: B,
+    sensor_bus: B,
+    escs: EmulatedEscs,
+    sensors: EmulatedSensors,
+    arms: Option<A>,
+    arms_m: [f64; 4],
+    crashed_reported: bool,
+    start_ns: u64,
+}
+
+fn require_simulated_plant(cfg: &Config) -> Result<()> {
+    anyhow::ensure!(
+        cfg.run.simulated_plant,
+        "config key run.simulated_plant is false: there is no plant to run"
+    );
+    Ok(())
+}
+
+impl<B: CanBus, A: ArmBoards> Node for PlantNode<B, A> {
+    const NAME: NodeName = NodeName::Plant;
+    type Devices = PlantDevices<B, A>;
+    type Input = ();
+    type Output = PlantTruth;
+
+    fn new(cfg: &Config, devices: PlantDevices<B, A>) -> Result<Self> {
+        require_simulated_plant(cfg)?;
+        let mut params = cfg.plant.clone();
+        params.mass_kg = run_mass_kg(cfg);
+        // The emulated Tic boards move the arms at their own configured speed and acceleration.
+        params.stepper.max_speed_m_s = f64::INFINITY;
+        params.stepper.max_accel_m_s2 = f64::INFINITY;
+        let start_xy = cfg
+            .mission
+            .waypoints_m
+            .first()
+            .copied()
+            .unwrap_or([0.0, 0.0]);
+        let plant = Plant::builder(params.clone(), cfg.run.airframe)
+            .dt_s(1.0 / cfg.run.rates.plant_hz)
+            .start(valhil_plant::dynamics::RigidBodyState::at_rest(
+                Vector3::new(start_xy[0], start_xy[1], 0.0),
+            ))
+            .build()?;
+        let nominal = params.arms.nominal_m();
+        Ok(Self {
+            plant,
+            params,
+            esc_bus: devices.esc_bus,
+            sensor_bus: devices.sensor_bus,
+            escs: EmulatedEscs::new(cfg.run.emulated_esc.clone())?,
+            sensors: EmulatedSensors::new(cfg.run.emulated_sensors.clone())?,
+            arms: devices.arms,
+            arms_m: [nominal; 4],
+            crashed_reported: false,
+            start_ns: 0,
+        })
+    }
+
+    fn start(&mut self, now_ns: u64, _: &mut dyn EventSink) -> Result<()> {
+        self.start_ns = now_ns;
+        Ok(())
+    }
+
+    fn tick(&mut self, tick: &Tick, _: (), events: &mut dyn EventSink) -> Result<PlantTruth> {
+        let now = tick.wake_ns;
+        self.escs.poll(&mut self.esc_bus, now)?;
+        // A crashed vehicle stays on the ground: its rotors are stopped.
+        let w_cmd = if self.crashed_reported {
+            [0.0; 4]
+        } else {
+            self.escs.commanded_rad_s(now)
+        };
+        if let Some(a) = self.arms.as_mut() {
+            a.serve(now.saturating_sub(self.start_ns))?;
+            for (i, arm_m) in self.arms_m.iter_mut().enumerate() {
+                if let Some(m) = a.arm_m(i) {
+                    *arm_m = m;
+                }
+            }
+        }
+        let demand = ActuatorDemand {
+            rotor_speed_rad_s: w_cmd,
+            arm_m: self.arms_m,
+        };
+        for _ in 0..=tick.skipped {
+            self.plant.step(&demand);
+        }
+        let plant = &self.plant;
+        self.escs.set_measured_rad_s(plant.rotor_speeds_rad_s());
+        let s = plant.state();
+        let f = plant.specific_force_body_m_s2();
+        self.sensors.set_truth(
+            SensorTruth {
+                position_m: s.position_m.into(),
+                velocity_m_s: s.velocity_m_s.into(),
+                euler_rad: s.euler_rad.into(),
+                euler_rate_rad_s: s.euler_rate_rad_s.into(),
+                specific_force_body_m_s2: f.into(),
+            },
+            now,
+        );
+        self.sensors.poll(&mut self.sensor_bus, now)?;
+        let c = plant.contact();
+        let u = plant.inputs();
+        let truth = PlantTruth {
+            sim_time_s: plant.time_s(),
+            position_m: s.position_m.into(),
+            velocity_m_s: s.velocity_m_s.into(),
+            attitude_rad: s.euler_rad.into(),
+            rates_rad_s: s.euler_rate_rad_s.into(),
+            rotor_speed_rad_s: plant.rotor_speeds_rad_s(),
+            arm_m: plant.arm_lengths_m(),
+            inputs: [u.thrust_n, u.torque_nm.x, u.torque_nm.y, u.torque_nm.z],
+            on_ground: u8::from(c.on_ground),
+            airborne_once: u8::from(c.airborne_once),
+            crashed: u8::from(c.crashed),
+            ..PlantTruth::default()
+        };
+        if c.crashed && !self.crashed_reported {
+            self.crashed_reported = true;
+            let td = plant.last_touchdown().unwrap_or_default();
+            let g = self.params.ground;
+            events.event(
+                EventLevel::Error,
+                samples::event_code::CRASH,
+                &format!(
+                    "plant crashed: touchdown {:.2} m/s, tilt {:.3} rad (limits {:.2} m/s, {:.3} rad)",
+                    td.speed_m_s, td.tilt_rad, g.crash_speed_m_s, g.crash_tilt_rad
+                ),
+            );
+        }
+        Ok(truth)
+    }
+}
+
+/// The plant node's streams: it publishes `truth`.
+pub struct PlantPorts {
+    truth: SamplePublisher<PlantTruth>,
+}
+
+impl<B: CanBus, A: ArmBoards> Ports<PlantNode<B, A>> for PlantPorts {
+    fn read(&mut self) {}
+
+    fn write(&mut self, output: &PlantTruth) {
+        let _ = self.truth.publish_stamped(*output);
+    }
+}
+
+/// The plant node of a process: on two bus participants, with the Tic boards on a pty.
+pub type ProcessPlant = PlantNode<ProcessBus, PtyTicBoards>;
+
+/// Opens the plant node's two bus participants, its Tic pty (its path printed on stdout as
+/// `tic-pty <path>` for `valhil run`) and its stream (for [`crate::nodes::run`]).
+pub fn open(ctx: &mut NodeContext) -> Result<(ProcessPlant, PlantPorts)> {
+    require_simulated_plant(&ctx.cfg)?;
+    let esc_bus = ctx.bus()?;
+    let sensor_bus = ctx.bus()?;
+    let tic = &ctx.cfg.run.tic;
+    let arms = if tic.ports.iter().any(|p| p == "emulated") {
+        let boards = PtyTicBoards::new(tic)?;
+        // `valhil run` reads this line to hand the pty to the actuator node.
+        println!("tic-pty {}", boards.slave_path().display());
+        let _ = std::io::stdout().flush();
+        Some(boards)
+    } else {
+        None
+    };
+    let node = PlantNode::new(
+        &ctx.cfg,
+        PlantDevices {
+            esc_bus,
+            sensor_bus,
+            arms,
+        },
+    )?;
+    let truth = ctx.services.publisher::<PlantTruth>(Stream::Truth)?;
+    Ok((node, PlantPorts { truth }))
+}
