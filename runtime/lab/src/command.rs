@@ -113,15 +113,20 @@ pub fn threads(arg: Option<usize>) -> usize {
     arg.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
+/// Everything `valhil experiment` computed (its `--json` document); an experiment not run is
+/// left out.
 #[derive(Serialize, Default)]
-/// Everything `valhil experiment` computed (its `--json` document).
 pub struct ExperimentOutput {
+    /// Table II.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub hover_table: Option<experiment::HoverTable>,
+    /// Table I and the attitude steps.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub arm_selection: Option<experiment::ArmSelection>,
+    /// Payload tracking at one mass.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub payload_tracking: Option<experiment::PayloadTracking>,
+    /// The payload sweep.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub payload_sweep: Option<experiment::PayloadSweep>,
 }

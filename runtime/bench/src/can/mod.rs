@@ -8,7 +8,7 @@
 //!   ([`bench_codec`]).
 //!
 //! The bus load at the default rates, which `valhil bench can` prints too, is computed by the
-//! drivers themselves (`valhil_drivers::bus_load`, `valhil_drivers::emulated::sensors::bus_load`).
+//! drivers themselves (`valhil_drivers::dronecan::bus_load`, `valhil_drivers::emulated::sensors::bus_load`).
 
 pub mod codec;
 pub mod latency;
