@@ -11,6 +11,15 @@
 /// left to the viewer: a file opens at its end, whole plots and trajectory drawn (`Following`
 /// would do that too, but makes the plots scroll a window of the run along with the cursor).
 pub fn blueprint() -> rerun::blueprint::Blueprint {
+    // Every node's loop health, from the table of nodes.
+    let loop_paths: Vec<String> = ["rate_hz", "jitter_p99_us", "deadline_misses"]
+        .iter()
+        .flat_map(|field| {
+            valhil_core::nodes::NODES
+                .iter()
+                .map(move |n| format!("health/{}/{field}", n.key))
+        })
+        .collect();
     use rerun::blueprint::components::PanelState;
     use rerun::blueprint::{
         Blueprint, BlueprintPanel, Horizontal, SelectionPanel, Spatial3DView, Tabs, TextLogView,
@@ -81,20 +90,7 @@ pub fn blueprint() -> rerun::blueprint::Blueprint {
             .into(),
             series(
                 "loops",
-                &[
-                    "health/plant/rate_hz",
-                    "health/sensors/rate_hz",
-                    "health/control/rate_hz",
-                    "health/actuators/rate_hz",
-                    "health/plant/jitter_p99_us",
-                    "health/sensors/jitter_p99_us",
-                    "health/control/jitter_p99_us",
-                    "health/actuators/jitter_p99_us",
-                    "health/plant/deadline_misses",
-                    "health/sensors/deadline_misses",
-                    "health/control/deadline_misses",
-                    "health/actuators/deadline_misses",
-                ],
+                &loop_paths.iter().map(String::as_str).collect::<Vec<_>>(),
             )
             .into(),
             series(

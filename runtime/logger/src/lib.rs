@@ -49,8 +49,8 @@ use rerun::sink::{FileSink, GrpcSink, GrpcSinkConnectionState, LogSink, SinkFlus
 use rerun::{RecordingStream, RecordingStreamBuilder, TimeColumn};
 use serde::Serialize;
 use valhil_core::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId, OperatorCommand,
-    PlantTruth, Sample, SetpointSample, StateEstimate, operator_code,
+    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, OperatorCommand, PlantTruth,
+    Sample, SetpointSample, StateEstimate, operator_code,
 };
 use valhil_core::ipc::services::{SampleSubscriber, ServiceError, ServiceSet, Stream};
 
@@ -58,14 +58,6 @@ use crate::schema::Channels;
 
 /// The application id of valhil recordings in Rerun.
 pub const APP_ID: &str = "valhil";
-
-/// The nodes whose `health/<node>` stream the logger records.
-pub const HEALTH_NODES: [NodeId; 4] = [
-    NodeId::Plant,
-    NodeId::Sensors,
-    NodeId::Control,
-    NodeId::Actuators,
-];
 
 /// Why the logger failed.
 #[derive(Debug, thiserror::Error)]
@@ -354,7 +346,7 @@ impl Logger {
             .subscriber_buffer(valhil_core::ipc::services::MAX_SUBSCRIBER_BUFFER)
             .build()?;
         let mut health = Vec::new();
-        for n in HEALTH_NODES {
+        for n in valhil_core::nodes::NODES.iter().map(|spec| spec.id) {
             health.push(ScalarStream::new(
                 &services,
                 Stream::Health(n),

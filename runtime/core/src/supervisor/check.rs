@@ -32,11 +32,12 @@ pub fn check_node(
     tic_port: Option<&str>,
 ) -> Result<String> {
     crate::supervisor::check_multiprocess_bus(&cfg.run.bus)?;
+    anyhow::ensure!(
+        !name.spec().simulated_only || cfg.run.simulated_plant,
+        "config key run.simulated_plant is false: there is no {} to run",
+        name.name()
+    );
     match name {
-        NodeName::Plant => anyhow::ensure!(
-            cfg.run.simulated_plant,
-            "config key run.simulated_plant is false: there is no plant to run"
-        ),
         NodeName::Actuators => {
             if cfg.run.airframe == valhil_plant::params::Airframe::Val
                 && cfg.run.tic.ports.iter().any(|p| p == "emulated")
@@ -47,7 +48,7 @@ pub fn check_node(
                 );
             }
         }
-        NodeName::Sensors | NodeName::Control => {}
+        NodeName::Plant | NodeName::Sensors | NodeName::Control => {}
     }
     Ok(format!(
         "valhil node {}: check passed (prefix `{prefix}`, bus `{}`, airframe {}); nothing was opened",
