@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-use valhil_core::ipc::samples::{ActuatorCommand, Event, NodeId, PlantTruth, event_code, now_ns};
+use valhil_core::ipc::samples::{ActuatorCommand, Event, EventCode, NodeId, PlantTruth, now_ns};
 use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::run::{DEADLINE, Run, node_pid, scratch, serial, signal, unique, wait_for};
 use valhil_tests::valhil_bin;
@@ -57,13 +57,13 @@ fn arm_refusal(prefix: &str, transient: &[&str], t0: Instant) -> String {
 fn wait_event(
     events: &mut valhil_core::ipc::services::SampleSubscriber<Event>,
     node: NodeId,
-    code: u32,
+    code: EventCode,
     what: &str,
 ) -> String {
     let mut got = None;
     wait_for(what, || {
         let _ = events.drain(|e| {
-            if got.is_none() && e.node_id() == node && e.code == code {
+            if got.is_none() && e.node_id() == node && e.kind() == Some(code) {
                 got = Some(e.message().to_string());
             }
         });
@@ -165,11 +165,11 @@ fn arming_with_the_controller_stopped_sends_no_rotor_command() {
     let before_arm = now_ns();
     // Arm (the reply may come before or after the watchdog trips; the events tell).
     let _ = operator("arm", &prefix);
-    wait_event(&mut events, NodeId::Actuators, event_code::ARMED, "arming");
+    wait_event(&mut events, NodeId::Actuators, EventCode::Armed, "arming");
     let why = wait_event(
         &mut events,
         NodeId::Actuators,
-        event_code::FAILSAFE,
+        EventCode::Failsafe,
         "the watchdog's failsafe",
     );
     assert!(why.contains("no fresh actuator command"), "{why}");
@@ -248,7 +248,7 @@ fn too_heavy_says_so_at_start_and_arming_is_refused() {
     let ev = wait_event(
         &mut events,
         NodeId::Actuators,
-        event_code::ARM_REFUSED,
+        EventCode::ArmRefused,
         "the refusal in the event log",
     );
     assert!(ev.starts_with("arming refused"), "{ev}");
@@ -279,7 +279,7 @@ fn arming_without_escs_is_refused_as_esc_lost() {
     wait_event(
         &mut events,
         NodeId::Actuators,
-        event_code::NODE_START,
+        EventCode::NodeStart,
         "the actuator node",
     );
     let err = arm_refusal(&prefix, &["the actuator node did not"], t0);
@@ -358,7 +358,7 @@ fn realtime_priority_is_applied_to_the_control_loop() {
     let start = wait_event(
         &mut events,
         NodeId::Control,
-        event_code::NODE_START,
+        EventCode::NodeStart,
         "the control node's start",
     );
     assert!(start.contains("SCHED_FIFO 10"), "{start}");
@@ -561,7 +561,7 @@ fn stop_on_crash_false_reports_the_crash_at_once_and_flies_on() {
     let ev = wait_event(
         &mut events,
         NodeId::Plant,
-        event_code::CRASH,
+        EventCode::Crash,
         "the crash event",
     );
     assert!(msg.ends_with(&ev), "{ev} / {msg}");

@@ -4,7 +4,7 @@
 use std::time::Duration;
 
 use serde_json::Value;
-use valhil_core::ipc::samples::{ActuatorCommand, Event, NodeId, event_code};
+use valhil_core::ipc::samples::{ActuatorCommand, Event, EventCode, NodeId};
 use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::run::{Run, node_pid, scratch, serial, signal, wait_for, write_config};
 
@@ -180,7 +180,7 @@ fn killed_control_node_trips_failsafe_and_rejoins() {
     // Armed and commands flowing.
     let mut armed = false;
     wait_for("arming", || {
-        let _ = events.drain(|e| armed |= e.code == event_code::ARMED);
+        let _ = events.drain(|e| armed |= e.code == EventCode::Armed.code());
         armed
     });
     let mut n = 0;
@@ -193,10 +193,10 @@ fn killed_control_node_trips_failsafe_and_rejoins() {
     let mut restarted = false;
     wait_for("failsafe and the restarted node", || {
         let _ = events.drain(|e| {
-            if e.code == event_code::FAILSAFE && e.node_id() == NodeId::Actuators {
+            if e.code == EventCode::Failsafe.code() && e.node_id() == NodeId::Actuators {
                 failsafe = Some(e.message().to_string());
             }
-            if e.code == event_code::NODE_START && e.node_id() == NodeId::Control {
+            if e.code == EventCode::NodeStart.code() && e.node_id() == NodeId::Control {
                 restarted = true;
             }
         });

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 use valhil_core::ipc::samples::{
-    ActuatorCommand, Event, LoopHealth, NodeId, PlantTruth, event_code,
+    ActuatorCommand, Event, EventCode, LoopHealth, NodeId, PlantTruth,
 };
 use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_drivers::can::{BusOptions, open_bus};
@@ -269,7 +269,7 @@ fn restarted_plant_keeps_the_tic_boards_reachable_and_flies_on() {
     let (mut new_plant, mut new_actuators) = (false, None);
     wait_for("the plant and the actuators to start again", || {
         let _ = events.drain(|e| {
-            if e.code == event_code::NODE_START {
+            if e.code == EventCode::NodeStart.code() {
                 new_plant |= e.node_id() == NodeId::Plant;
                 if e.node_id() == NodeId::Actuators {
                     new_actuators = Some(e.timestamp_ns);
@@ -290,7 +290,7 @@ fn restarted_plant_keeps_the_tic_boards_reachable_and_flies_on() {
     wait_airborne(&services, 0.5);
     let mut tic_faults = Vec::new();
     let _ = events.drain(|e| {
-        if e.code == event_code::FAILSAFE
+        if e.code == EventCode::Failsafe.code()
             && e.message().contains("Tic")
             && e.timestamp_ns > restarted_ns
         {
@@ -325,13 +325,13 @@ fn stopped_control_node_is_reported_killed_and_restarted() {
     let mut restarted = false;
     wait_for("the stall event and the restarted control node", || {
         let _ = events.drain(|e| {
-            if e.code == event_code::NODE_STALLED
+            if e.code == EventCode::NodeStalled.code()
                 && e.node_id() == NodeId::Supervisor
                 && e.message().contains("control")
             {
                 stalled.get_or_insert_with(|| e.message().to_string());
             }
-            restarted |= e.code == event_code::NODE_START && e.node_id() == NodeId::Control;
+            restarted |= e.code == EventCode::NodeStart.code() && e.node_id() == NodeId::Control;
         });
         stalled.is_some() && restarted
     });
@@ -364,7 +364,7 @@ fn stopped_control_node_is_reported_without_restart() {
     signal(control[0], libc::SIGSTOP);
     let (stalled, again) = (std::cell::Cell::new(false), std::cell::Cell::new(false));
     let on_event = |e: &Event| {
-        if e.code == event_code::NODE_STALLED && e.node_id() == NodeId::Supervisor {
+        if e.code == EventCode::NodeStalled.code() && e.node_id() == NodeId::Supervisor {
             stalled.set(stalled.get() || e.message().contains("stopped ticking"));
             again.set(again.get() || e.message().contains("ticks again"));
         }
@@ -441,7 +441,8 @@ fn foreign_control_node_cannot_command_the_rotors() {
     let mut refused = false;
     wait_for("the actuators' refusal event", || {
         let _ = events.drain(|e| {
-            refused |= e.code == event_code::FOREIGN_COMMAND && e.node_id() == NodeId::Actuators
+            refused |=
+                e.code == EventCode::ForeignCommand.code() && e.node_id() == NodeId::Actuators
         });
         refused
     });

@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use valhil_core::ipc::samples::{Event, NodeId, event_code};
+use valhil_core::ipc::samples::{Event, EventCode, NodeId};
 use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_drivers::emulated::tic::{EmulatedTic, EmulatedTicConfig};
 use valhil_drivers::tic::protocol::{Command, OperationState, Protocol};
@@ -277,7 +277,7 @@ fn arming_refused_for(tag: &str, bad: u8, behaviour: Board, reason: &str) {
     wait_for("the refusal in the event log", || {
         let _ = events.drain(|e| {
             if e.node_id() == NodeId::Actuators
-                && e.code == event_code::ARM_REFUSED
+                && e.code == EventCode::ArmRefused.code()
                 && e.message().contains(reason)
             {
                 refusal.get_or_insert_with(|| e.message().to_string());

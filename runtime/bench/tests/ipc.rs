@@ -68,7 +68,7 @@ fn every_sample_type_round_trips() {
             position_m: [4.0, 5.0, 6.0],
             velocity_m_s: [1.0, 0.0, 0.0],
             yaw_rad: 0.3,
-            phase: phase_code::PATH,
+            phase: PhaseCode::Path.code(),
             reached_altitude: 1,
         },
     );
@@ -97,7 +97,7 @@ fn every_sample_type_round_trips() {
         rotor_speed_rad_s: [399.0; 4],
         arm_m: [0.25; 4],
         failsafe: 1,
-        failsafe_reason: failsafe_reason::ESC_LOST | failsafe_reason::TIC_LOST,
+        failsafe_reason: FailsafeBit::EscLost.code() | FailsafeBit::TicLost.code(),
         ..ActuatorFeedback::default()
     };
     fb.esc[2] = EscHealth {
@@ -158,7 +158,7 @@ fn every_sample_type_round_trips() {
     );
     let mut ev = Event::new(
         EventLevel::Warn,
-        event_code::FAILSAFE,
+        EventCode::Failsafe,
         NodeId::Actuators,
         "ESC 3 lost",
     );
@@ -341,7 +341,7 @@ fn events_from_several_publishers_all_reach_the_logger() {
         for (node, publisher) in nodes.iter().zip(&mut pubs) {
             let e = Event::new(
                 EventLevel::Info,
-                event_code::NODE_START,
+                EventCode::NodeStart,
                 *node,
                 &format!("{node} round {round}"),
             );
@@ -442,7 +442,7 @@ fn stale_child(prefix: &str) {
     publisher.publish_stamped(StateEstimate::default()).unwrap();
     let up = Event::new(
         EventLevel::Info,
-        event_code::NODE_START,
+        EventCode::NodeStart,
         NodeId::Estimator,
         "up",
     );

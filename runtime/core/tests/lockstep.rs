@@ -10,8 +10,8 @@ use std::rc::Rc;
 
 use valhil_core::config::Config;
 use valhil_core::ipc::samples::{
-    ActuatorFeedback, EventLevel, OperatorCommand, PlantTruth, Sample, StateEstimate, event_code,
-    phase_code,
+    ActuatorFeedback, EventCode, EventLevel, OperatorCommand, PhaseCode, PlantTruth, Sample,
+    StateEstimate,
 };
 use valhil_core::nodes::actuators::safety::TIC_OPERATION_NORMAL;
 use valhil_core::nodes::actuators::tic::{TicLink, TicSnapshot};
@@ -138,7 +138,7 @@ struct Flight {
     max_altitude_m: f64,
     crashed: bool,
     failsafes: u32,
-    events: Vec<(EventLevel, u32, String)>,
+    events: Vec<(EventLevel, EventCode, String)>,
 }
 
 /// Flies `cfg` for at most `max_s` simulated seconds, or until the mission is done.
@@ -243,7 +243,7 @@ fn fly(cfg: &Config, max_s: f64) -> Flight {
                 let dev = (z - cfg.mission.altitude_m).abs();
                 f.max_alt_dev_after_reach_m = f.max_alt_dev_after_reach_m.max(dev);
             }
-            if sp.phase == phase_code::DONE {
+            if sp.phase == PhaseCode::Done.code() {
                 f.done_at_s = Some(t_s);
             }
         }
@@ -275,7 +275,7 @@ fn plant_sensors_control_actuators_hover_in_lockstep() {
     let summary = format!("{f:?}");
     assert!(f.armed_at_s.is_some_and(|t| t < 1.0), "{summary}");
     assert_eq!(
-        f.events.iter().filter(|e| e.1 == event_code::ARMED).count(),
+        f.events.iter().filter(|e| e.1 == EventCode::Armed).count(),
         1,
         "{summary}"
     );

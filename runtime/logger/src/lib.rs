@@ -49,8 +49,8 @@ use rerun::sink::{FileSink, GrpcSink, GrpcSinkConnectionState, LogSink, SinkFlus
 use rerun::{RecordingStream, RecordingStreamBuilder, TimeColumn};
 use serde::Serialize;
 use valhil_core::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, OperatorCommand, PlantTruth,
-    Sample, SetpointSample, StateEstimate, operator_code,
+    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, OperatorCode,
+    OperatorCommand, PlantTruth, Sample, SetpointSample, StateEstimate,
 };
 use valhil_core::ipc::services::{SampleSubscriber, ServiceError, ServiceSet, Stream};
 
@@ -532,10 +532,10 @@ impl Logger {
         for o in self.pending_operator.drain(..) {
             rec.set_duration_secs("time", since(o.timestamp_ns, t0) as f64 / 1e9);
             rec.set_time_sequence("sequence", seq_i64(o.sequence));
-            let what = match o.command {
-                operator_code::ARM => "arm".to_string(),
-                operator_code::DISARM => "disarm".to_string(),
-                c => format!("command {c}"),
+            let what = match o.kind() {
+                Some(OperatorCode::Arm) => "arm".to_string(),
+                Some(OperatorCode::Disarm) => "disarm".to_string(),
+                None => format!("command {}", o.command),
             };
             rec.log(
                 "events",

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 use valhil_core::ipc::samples::{
-    Event, EventLevel, NodeId, PlantTruth, Sample, StateEstimate, event_code,
+    Event, EventCode, EventLevel, NodeId, PlantTruth, Sample, StateEstimate,
 };
 use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::run::{lines_of, scratch, serial, valhil};
@@ -194,7 +194,7 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     events
         .publish_stamped(Event::new(
             EventLevel::Warn,
-            event_code::FAULT,
+            EventCode::Fault,
             NodeId::Control,
             "test warning",
         ))

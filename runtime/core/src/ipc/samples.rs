@@ -24,13 +24,13 @@
 //! | [`Event`] | `events` | every node |
 //!
 //! ```
-//! use valhil_core::ipc::samples::{Event, EventLevel, NodeId, Sample, StateEstimate, event_code, now_ns};
+//! use valhil_core::ipc::samples::{Event, EventCode, EventLevel, NodeId, Sample, StateEstimate, now_ns};
 //!
 //! let mut s = StateEstimate { position_m: [0.0, 0.0, 1.5], ..StateEstimate::default() };
 //! s.stamp(7, now_ns());
 //! assert_eq!(s.sequence(), 7);
 //!
-//! let e = Event::new(EventLevel::Info, event_code::ARMED, NodeId::Control, "armed by operator");
+//! let e = Event::new(EventLevel::Info, EventCode::Armed, NodeId::Control, "armed by operator");
 //! assert_eq!(e.message(), "armed by operator");
 //! ```
 
@@ -218,16 +218,49 @@ pub struct StateEstimate {
 }
 impl_sample!(StateEstimate, State);
 
-/// [`SetpointSample::phase`] codes.
-pub mod phase_code {
-    /// Climbing to the flight altitude.
-    pub const TAKE_OFF: u8 = 0;
-    /// Following the path.
-    pub const PATH: u8 = 1;
-    /// Holding at the last waypoint.
-    pub const HOLD: u8 = 2;
-    /// Hold time is over.
-    pub const DONE: u8 = 3;
+/// Defines an enum of wire codes: `#[repr(<int>)]` with the width of the sample field that
+/// carries it, `code()`, `from_code()` (`None` for a code no variant has: a foreign or newer
+/// producer, counted by the reader, never trusted) and `ALL`. The sample fields stay plain
+/// integers: a `#[repr(C)]` sample in shared memory may hold any bit pattern, which an enum
+/// field must not.
+macro_rules! wire_codes {
+    ($(#[$m:meta])* pub enum $name:ident: $t:ident { $($(#[$vm:meta])* $v:ident = $c:expr,)* }) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        #[repr($t)]
+        pub enum $name {
+            $($(#[$vm])* $v = $c,)*
+        }
+
+        impl $name {
+            /// Every variant, in declaration order.
+            pub const ALL: &'static [Self] = &[$(Self::$v,)*];
+
+            /// The code on the wire.
+            pub const fn code(self) -> $t {
+                self as $t
+            }
+
+            /// The variant of a wire code; `None` for a code no variant has.
+            pub fn from_code(code: $t) -> Option<Self> {
+                Self::ALL.iter().copied().find(|v| v.code() == code)
+            }
+        }
+    };
+}
+
+wire_codes! {
+    /// [`SetpointSample::phase`]: the mission phase on the wire.
+    pub enum PhaseCode: u8 {
+        /// Climbing to the flight altitude.
+        TakeOff = 0,
+        /// Following the path.
+        Path = 1,
+        /// Holding at the last waypoint.
+        Hold = 2,
+        /// Hold time is over.
+        Done = 3,
+    }
 }
 
 /// The reference the controller tracks (`setpoint` stream).
@@ -245,7 +278,7 @@ pub struct SetpointSample {
     pub velocity_m_s: [f64; 3],
     /// Yaw (rad).
     pub yaw_rad: f64,
-    /// Mission phase ([`phase_code`]).
+    /// Mission phase ([`PhaseCode`]).
     pub phase: u8,
     /// 1 once the mission saw the flight altitude reached during take-off.
     pub reached_altitude: u8,
@@ -263,22 +296,22 @@ impl SetpointSample {
     /// ```
     pub fn phase_code(phase: Phase) -> u8 {
         match phase {
-            Phase::TakeOff => phase_code::TAKE_OFF,
-            Phase::Path => phase_code::PATH,
-            Phase::Hold => phase_code::HOLD,
-            Phase::Done => phase_code::DONE,
+            Phase::TakeOff => PhaseCode::TakeOff,
+            Phase::Path => PhaseCode::Path,
+            Phase::Hold => PhaseCode::Hold,
+            Phase::Done => PhaseCode::Done,
         }
+        .code()
     }
 
     /// The mission phase of [`SetpointSample::phase`]; `None` for an unknown code.
     pub fn mission_phase(&self) -> Option<Phase> {
-        match self.phase {
-            phase_code::TAKE_OFF => Some(Phase::TakeOff),
-            phase_code::PATH => Some(Phase::Path),
-            phase_code::HOLD => Some(Phase::Hold),
-            phase_code::DONE => Some(Phase::Done),
-            _ => None,
-        }
+        PhaseCode::from_code(self.phase).map(|c| match c {
+            PhaseCode::TakeOff => Phase::TakeOff,
+            PhaseCode::Path => Phase::Path,
+            PhaseCode::Hold => Phase::Hold,
+            PhaseCode::Done => Phase::Done,
+        })
     }
 }
 
@@ -350,22 +383,36 @@ pub struct TicHealth {
     pub error_bits: u32,
 }
 
-/// [`ActuatorFeedback::failsafe_reason`] bits.
-pub mod failsafe_reason {
-    /// No failsafe.
-    pub const NONE: u32 = 0;
-    /// No fresh [`ActuatorCommand`](super::ActuatorCommand) within the timeout.
-    pub const COMMAND_STALE: u32 = 1 << 0;
-    /// An ESC stopped reporting.
-    pub const ESC_LOST: u32 = 1 << 1;
-    /// A Tic stopped reporting.
-    pub const TIC_LOST: u32 = 1 << 2;
-    /// An ESC or Tic reported an error.
-    pub const DEVICE_ERROR: u32 = 1 << 3;
-    /// Operator request.
-    pub const OPERATOR: u32 = 1 << 4;
-    /// Anything else.
-    pub const OTHER: u32 = 1 << 31;
+wire_codes! {
+    /// [`ActuatorFeedback::failsafe_reason`]: each cause is one bit of the field (several may be
+    /// set; 0 is no failsafe). Test a bit with [`FailsafeBit::is_set`].
+    pub enum FailsafeBit: u32 {
+        /// No fresh [`ActuatorCommand`] within the timeout.
+        CommandStale = 1 << 0,
+        /// An ESC stopped reporting.
+        EscLost = 1 << 1,
+        /// A Tic stopped reporting.
+        TicLost = 1 << 2,
+        /// An ESC or Tic reported an error.
+        DeviceError = 1 << 3,
+        /// Operator request.
+        Operator = 1 << 4,
+        /// Anything else.
+        Other = 1 << 31,
+    }
+}
+
+impl FailsafeBit {
+    /// Whether this cause's bit is set in a [`ActuatorFeedback::failsafe_reason`] field.
+    ///
+    /// ```
+    /// use valhil_core::ipc::samples::FailsafeBit;
+    /// let field = FailsafeBit::EscLost.code() | FailsafeBit::TicLost.code();
+    /// assert!(FailsafeBit::EscLost.is_set(field) && !FailsafeBit::CommandStale.is_set(field));
+    /// ```
+    pub const fn is_set(self, field: u32) -> bool {
+        field & self.code() != 0
+    }
 }
 
 /// What the actuators measured (`feedback` stream).
@@ -387,7 +434,7 @@ pub struct ActuatorFeedback {
     pub tic: [TicHealth; 4],
     /// Non-zero while the actuators are in failsafe.
     pub failsafe: u8,
-    /// Why ([`failsafe_reason`] bits).
+    /// Why ([`FailsafeBit`] bits; 0 is no failsafe).
     pub failsafe_reason: u32,
     /// 1 while armed (commands pass through to the actuators).
     pub armed: u8,
@@ -512,36 +559,38 @@ impl EventLevel {
     }
 }
 
-/// [`Event::code`] values.
-pub mod event_code {
-    /// A node started.
-    pub const NODE_START: u32 = 1;
-    /// A node stopped cleanly.
-    pub const NODE_STOP: u32 = 2;
-    /// Stale resources of dead nodes were removed at start.
-    pub const STALE_CLEANUP: u32 = 3;
-    /// The vehicle was armed.
-    pub const ARMED: u32 = 10;
-    /// The vehicle was disarmed.
-    pub const DISARMED: u32 = 11;
-    /// An arming request was refused by the pre-arm check (the text says why).
-    pub const ARM_REFUSED: u32 = 12;
-    /// The simulated plant crashed (the text gives the touchdown speed and tilt).
-    pub const CRASH: u32 = 33;
-    /// Failsafe entered.
-    pub const FAILSAFE: u32 = 20;
-    /// Failsafe cleared.
-    pub const FAILSAFE_CLEARED: u32 = 21;
-    /// A device or software fault.
-    pub const FAULT: u32 = 30;
-    /// A loop missed deadlines.
-    pub const DEADLINE: u32 = 31;
-    /// Samples were lost.
-    pub const SAMPLES_LOST: u32 = 32;
-    /// A node stopped ticking (the supervisor saw no loop progress), or ticks again.
-    pub const NODE_STALLED: u32 = 40;
-    /// The actuators refused commands from a control node the supervisor did not start.
-    pub const FOREIGN_COMMAND: u32 = 41;
+wire_codes! {
+    /// [`Event::code`]: what an event reports.
+    pub enum EventCode: u32 {
+        /// A node started.
+        NodeStart = 1,
+        /// A node stopped cleanly.
+        NodeStop = 2,
+        /// Stale resources of dead nodes were removed at start.
+        StaleCleanup = 3,
+        /// The vehicle was armed.
+        Armed = 10,
+        /// The vehicle was disarmed.
+        Disarmed = 11,
+        /// An arming request was refused by the pre-arm check (the text says why).
+        ArmRefused = 12,
+        /// Failsafe entered.
+        Failsafe = 20,
+        /// Failsafe cleared.
+        FailsafeCleared = 21,
+        /// A device or software fault.
+        Fault = 30,
+        /// A loop missed deadlines.
+        Deadline = 31,
+        /// Samples were lost.
+        SamplesLost = 32,
+        /// The simulated plant crashed (the text gives the touchdown speed and tilt).
+        Crash = 33,
+        /// A node stopped ticking (the supervisor saw no loop progress), or ticks again.
+        NodeStalled = 40,
+        /// The actuators refused commands from a control node the supervisor did not start.
+        ForeignCommand = 41,
+    }
 }
 
 /// Capacity of [`Event::text`] in bytes.
@@ -557,7 +606,7 @@ pub struct Event {
     pub timestamp_ns: u64,
     /// Producer sequence number.
     pub sequence: u64,
-    /// What happened ([`event_code`]).
+    /// What happened ([`EventCode`]).
     pub code: u32,
     /// [`EventLevel`] code.
     pub level: u8,
@@ -598,15 +647,20 @@ impl Event {
     /// An unstamped event (sequence and timestamp 0; the publisher's
     /// [`publish_stamped`](crate::ipc::services::SamplePublisher::publish_stamped) sets them).
     /// `message` is truncated as in [`Event::set_message`].
-    pub fn new(level: EventLevel, code: u32, node: NodeId, message: &str) -> Self {
+    pub fn new(level: EventLevel, code: EventCode, node: NodeId, message: &str) -> Self {
         let mut e = Self {
             level: level as u8,
-            code,
+            code: code.code(),
             node: node.code(),
             ..Self::default()
         };
         e.set_message(message);
         e
+    }
+
+    /// What the event reports; `None` for a code no [`EventCode`] has (a foreign producer).
+    pub fn kind(&self) -> Option<EventCode> {
+        EventCode::from_code(self.code)
     }
 
     /// Stores `message`, truncated to at most [`EVENT_TEXT_LEN`] bytes at a UTF-8 character
@@ -693,6 +747,53 @@ mod tests {
     }
 
     #[test]
+    fn wire_codes_round_trip_and_refuse_unknown_codes() {
+        fn check<T: Copy + PartialEq + std::fmt::Debug, C: Copy + PartialEq + std::fmt::Debug>(
+            all: &[T],
+            code: impl Fn(T) -> C,
+            from: impl Fn(C) -> Option<T>,
+            unknown: C,
+        ) {
+            for (i, &v) in all.iter().enumerate() {
+                assert_eq!(from(code(v)), Some(v));
+                for &w in &all[i + 1..] {
+                    assert_ne!(code(v), code(w), "{v:?} and {w:?} share a code");
+                }
+            }
+            assert_eq!(from(unknown), None);
+        }
+        check(EventCode::ALL, EventCode::code, EventCode::from_code, 0);
+        check(EventCode::ALL, EventCode::code, EventCode::from_code, 9999);
+        check(PhaseCode::ALL, PhaseCode::code, PhaseCode::from_code, 99);
+        check(
+            OperatorCode::ALL,
+            OperatorCode::code,
+            OperatorCode::from_code,
+            0,
+        );
+        check(
+            FailsafeBit::ALL,
+            FailsafeBit::code,
+            FailsafeBit::from_code,
+            0,
+        );
+        for b in FailsafeBit::ALL {
+            assert_eq!(b.code().count_ones(), 1, "{b:?} is not one bit");
+        }
+        // The published wire values, which recordings and other tools read.
+        assert_eq!(EventCode::Armed.code(), 10);
+        assert_eq!(EventCode::ForeignCommand.code(), 41);
+        assert_eq!(FailsafeBit::Operator.code(), 1 << 4);
+        let e = Event::new(EventLevel::Warn, EventCode::Crash, NodeId::Plant, "x");
+        assert_eq!((e.code, e.kind()), (33, Some(EventCode::Crash)));
+        let foreign = Event {
+            code: 7,
+            ..Event::default()
+        };
+        assert_eq!(foreign.kind(), None);
+    }
+
+    #[test]
     fn phase_codes_round_trip() {
         for p in [Phase::TakeOff, Phase::Path, Phase::Hold, Phase::Done] {
             let s = SetpointSample {
@@ -717,12 +818,15 @@ mod tests {
     }
 }
 
-/// Operator requests to the actuator node (`valhil arm`, `valhil disarm`).
-pub mod operator_code {
-    /// Arm (also leaves failsafe).
-    pub const ARM: u8 = 1;
-    /// Disarm.
-    pub const DISARM: u8 = 2;
+wire_codes! {
+    /// [`OperatorCommand::command`]: operator requests to the actuator node (`valhil arm`,
+    /// `valhil disarm`).
+    pub enum OperatorCode: u8 {
+        /// Arm (also leaves failsafe).
+        Arm = 1,
+        /// Disarm.
+        Disarm = 2,
+    }
 }
 
 /// An operator request, published by `valhil arm` / `valhil disarm`.
@@ -734,7 +838,14 @@ pub struct OperatorCommand {
     pub timestamp_ns: u64,
     /// Producer's sequence number.
     pub sequence: u64,
-    /// One of [`operator_code`].
+    /// One of [`OperatorCode`].
     pub command: u8,
 }
 impl_sample!(OperatorCommand, Operator);
+
+impl OperatorCommand {
+    /// The request; `None` for a code no [`OperatorCode`] has.
+    pub fn kind(&self) -> Option<OperatorCode> {
+        OperatorCode::from_code(self.command)
+    }
+}

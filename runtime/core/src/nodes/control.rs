@@ -7,7 +7,9 @@ use valhil_controllers::cascade::{FlightController, Setpoint, StateEstimate as C
 use valhil_controllers::mission::Mission;
 
 use crate::config::{Config, controller_airframe, vehicle_constants};
-use crate::ipc::samples::{self, ActuatorCommand, ActuatorFeedback, SetpointSample, StateEstimate};
+use crate::ipc::samples::{
+    ActuatorCommand, ActuatorFeedback, PhaseCode, SetpointSample, StateEstimate,
+};
 use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream};
 use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, STATE_STALE_NS, run_mass_kg};
 use crate::rtloop::Tick;
@@ -152,7 +154,7 @@ impl Node for ControlNode {
             phase: if started.is_some() {
                 SetpointSample::phase_code(self.mission.phase())
             } else {
-                samples::phase_code::TAKE_OFF
+                PhaseCode::TakeOff.code()
             },
             reached_altitude: u8::from(self.mission.reached_altitude()),
             ..SetpointSample::default()
@@ -272,7 +274,7 @@ mod tests {
             (3, 77)
         );
         assert_eq!(out.setpoint.position_m, [1.0, 2.0, 3.0]);
-        assert_eq!(out.setpoint.phase, samples::phase_code::TAKE_OFF);
+        assert_eq!(out.setpoint.phase, PhaseCode::TakeOff.code());
         assert!(events.is_empty());
     }
 

@@ -36,7 +36,7 @@ use anyhow::{Context, Result};
 use valhil_drivers::can::{BusOptions, CanBus, open_bus};
 
 use crate::config::Config;
-use crate::ipc::samples::{self, Event, EventLevel, LoopHealth, NodeId};
+use crate::ipc::samples::{self, Event, EventCode, EventLevel, LoopHealth, NodeId};
 use crate::ipc::services::{ServiceSet, Stream};
 use crate::rtloop::{FixedRateLoop, KernelRt, MissPolicy, RtConfig, Tick};
 
@@ -200,12 +200,12 @@ pub const STATE_STALE_NS: u64 = 100_000_000;
 /// test.
 pub trait EventSink {
     /// Reports one event.
-    fn event(&mut self, level: EventLevel, code: u32, message: &str);
+    fn event(&mut self, level: EventLevel, code: EventCode, message: &str);
 }
 
 /// Events collected in memory, for tests and replay: `(level, code, message)`.
-impl EventSink for Vec<(EventLevel, u32, String)> {
-    fn event(&mut self, level: EventLevel, code: u32, message: &str) {
+impl EventSink for Vec<(EventLevel, EventCode, String)> {
+    fn event(&mut self, level: EventLevel, code: EventCode, message: &str) {
         self.push((level, code, message.to_string()));
     }
 }
@@ -313,7 +313,7 @@ impl NodeContext {
     }
 
     /// Publishes an event (and prints it on stderr).
-    pub fn event(&mut self, level: EventLevel, code: u32, message: &str) {
+    pub fn event(&mut self, level: EventLevel, code: EventCode, message: &str) {
         let id = self.name.id();
         eprintln!("[{id}] {level:?}: {message}");
         let _ = self
@@ -365,7 +365,7 @@ impl NodeContext {
 }
 
 impl EventSink for NodeContext {
-    fn event(&mut self, level: EventLevel, code: u32, message: &str) {
+    fn event(&mut self, level: EventLevel, code: EventCode, message: &str) {
         NodeContext::event(self, level, code, message);
     }
 }
@@ -431,7 +431,7 @@ where
     let r = ctx.apply_realtime().and_then(|rt| {
         ctx.event(
             EventLevel::Info,
-            samples::event_code::NODE_START,
+            EventCode::NodeStart,
             &format!("{name} node started; {}", rt.describe()),
         );
         let (mut node, mut ports) = open(ctx)?;
@@ -440,12 +440,12 @@ where
     match &r {
         Ok(()) => ctx.event(
             EventLevel::Info,
-            samples::event_code::NODE_STOP,
+            EventCode::NodeStop,
             &format!("{name} node stopped"),
         ),
         Err(e) => ctx.event(
             EventLevel::Error,
-            samples::event_code::NODE_STOP,
+            EventCode::NodeStop,
             &format!("{name} node failed: {e:#}"),
         ),
     }

@@ -14,7 +14,7 @@ use valhil_plant::params::PlantParams;
 use valhil_plant::{ActuatorDemand, Plant};
 
 use crate::config::{Config, TicConfig};
-use crate::ipc::samples::{self, EventLevel, PlantTruth};
+use crate::ipc::samples::{EventCode, EventLevel, PlantTruth};
 use crate::ipc::services::{SamplePublisher, Stream};
 use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, ProcessBus, run_mass_kg};
 use crate::rtloop::Tick;
@@ -207,7 +207,7 @@ impl<B: CanBus, A: ArmBoards> Node for PlantNode<B, A> {
             let g = self.params.ground;
             events.event(
                 EventLevel::Error,
-                samples::event_code::CRASH,
+                EventCode::Crash,
                 &format!(
                     "plant crashed: touchdown {:.2} m/s, tilt {:.3} rad (limits {:.2} m/s, {:.3} rad)",
                     td.speed_m_s, td.tilt_rad, g.crash_speed_m_s, g.crash_tilt_rad

@@ -32,8 +32,8 @@ use valhil_plant::params::Airframe;
 
 use crate::config::{Config, RestartPolicy};
 use crate::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId, OperatorCommand,
-    PlantTruth, SetpointSample, event_code, operator_code,
+    ActuatorCommand, ActuatorFeedback, Event, EventCode, EventLevel, LoopHealth, NodeId,
+    OperatorCode, OperatorCommand, PlantTruth, SetpointSample,
 };
 use crate::ipc::services::{ServiceSet, Stream};
 use crate::metrics::{SaturationFlags, TrackingMetrics, judge};
@@ -719,7 +719,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut fb_sub = services.subscriber::<ActuatorFeedback>(Stream::Feedback)?;
     let mut ev_sub = services.subscriber::<Event>(Stream::Events)?;
     let mut ev_pub = services.publisher::<Event>(Stream::Events)?;
-    let mut report = |level: EventLevel, code: u32, text: &str| {
+    let mut report = |level: EventLevel, code: EventCode, text: &str| {
         eprintln!("valhil run: {text}");
         let _ = ev_pub.publish_stamped(Event::new(level, code, NodeId::Supervisor, text));
     };
@@ -989,7 +989,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
                 let pid = p.child.id();
                 report(
                     EventLevel::Error,
-                    event_code::NODE_STALLED,
+                    EventCode::NodeStalled,
                     &format!(
                         "the {name} node (pid {pid}) stopped ticking: no loop progress for {:.1} s",
                         silent.as_secs_f64()
@@ -1001,7 +1001,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
                     let _ = p.child.wait();
                     report(
                         EventLevel::Warn,
-                        event_code::NODE_STALLED,
+                        EventCode::NodeStalled,
                         &format!("killed the stalled {name} node (pid {pid}) to restart it"),
                     );
                     p.restart_at =
@@ -1015,7 +1015,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
                 p.stalled = false;
                 report(
                     EventLevel::Info,
-                    event_code::NODE_STALLED,
+                    EventCode::NodeStalled,
                     &format!("the {name} node (pid {}) ticks again", p.child.id()),
                 );
             }
@@ -1297,10 +1297,11 @@ pub fn operator(prefix: &str, arm: bool, timeout: Duration) -> Result<()> {
         if last_sent.is_none_or(|t| t.elapsed() >= Duration::from_millis(200)) {
             publisher.publish_stamped(OperatorCommand {
                 command: if arm {
-                    operator_code::ARM
+                    OperatorCode::Arm
                 } else {
-                    operator_code::DISARM
-                },
+                    OperatorCode::Disarm
+                }
+                .code(),
                 ..OperatorCommand::default()
             })?;
             last_sent = Some(Instant::now());
@@ -1313,7 +1314,7 @@ pub fn operator(prefix: &str, arm: bool, timeout: Duration) -> Result<()> {
         let mut refused = None;
         let _ = events.drain(|e| {
             if arm
-                && e.code == crate::ipc::samples::event_code::ARM_REFUSED
+                && e.code == EventCode::ArmRefused.code()
                 && e.node_id() == NodeId::Actuators
                 && e.timestamp_ns >= asked_ns
                 && e.message().starts_with("arming refused")

@@ -12,8 +12,8 @@ use valhil_plant::params::Airframe;
 
 use crate::config::Config;
 use crate::ipc::samples::{
-    self, ActuatorCommand, ActuatorFeedback, EventLevel, OperatorCommand, StateEstimate,
-    operator_code,
+    ActuatorCommand, ActuatorFeedback, EventCode, EventLevel, FailsafeBit, OperatorCode,
+    OperatorCommand, StateEstimate,
 };
 use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream};
 use crate::nodes::{
@@ -130,15 +130,15 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
         if let Some(msg) = self.tics.take_report() {
             events.event(
                 EventLevel::Info,
-                samples::event_code::NODE_START,
+                EventCode::NodeStart,
                 &format!("actuators Tic thread: {msg}"),
             );
         }
         let mut operator_arm = false;
         for op in &input.operator {
-            match op.command {
-                operator_code::ARM => operator_arm = true,
-                operator_code::DISARM => {
+            match op.kind() {
+                Some(OperatorCode::Arm) => operator_arm = true,
+                Some(OperatorCode::Disarm) => {
                     self.auto_arm_pending = false;
                     self.safety.disarm();
                 }
@@ -193,7 +193,7 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
                         } else {
                             format!("auto-arm waiting: {r}")
                         };
-                        events.event(EventLevel::Warn, samples::event_code::ARM_REFUSED, &text);
+                        events.event(EventLevel::Warn, EventCode::ArmRefused, &text);
                     }
                     self.last_refusal = Some(r.code());
                 }
@@ -210,7 +210,7 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
             self.last_foreign_report_ns = Some(now);
             events.event(
                 EventLevel::Error,
-                samples::event_code::FOREIGN_COMMAND,
+                EventCode::ForeignCommand,
                 &format!("refused {n} commands not from this run's control node"),
             );
         }
@@ -231,19 +231,15 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
         self.tics.set_targets_m(out.arm_m);
         for ev in self.safety.take_events() {
             let (level, code, text) = match ev {
-                SafetyEvent::Armed => (
-                    EventLevel::Info,
-                    samples::event_code::ARMED,
-                    "armed".to_string(),
-                ),
+                SafetyEvent::Armed => (EventLevel::Info, EventCode::Armed, "armed".to_string()),
                 SafetyEvent::Disarmed => (
                     EventLevel::Info,
-                    samples::event_code::DISARMED,
+                    EventCode::Disarmed,
                     "disarmed".to_string(),
                 ),
                 SafetyEvent::Failsafe(r) => (
                     EventLevel::Error,
-                    samples::event_code::FAILSAFE,
+                    EventCode::Failsafe,
                     format!("failsafe: {r}"),
                 ),
             };
@@ -274,11 +270,12 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
         if let SafetyState::Failsafe { reason, .. } = self.safety.state() {
             fb.failsafe = 1;
             fb.failsafe_reason = match reason {
-                FailsafeReason::CommandTimeout => samples::failsafe_reason::COMMAND_STALE,
-                FailsafeReason::EscLost { .. } => samples::failsafe_reason::ESC_LOST,
-                FailsafeReason::TicFault { .. } => samples::failsafe_reason::DEVICE_ERROR,
-                FailsafeReason::Operator => samples::failsafe_reason::OPERATOR,
-            };
+                FailsafeReason::CommandTimeout => FailsafeBit::CommandStale,
+                FailsafeReason::EscLost { .. } => FailsafeBit::EscLost,
+                FailsafeReason::TicFault { .. } => FailsafeBit::DeviceError,
+                FailsafeReason::Operator => FailsafeBit::Operator,
+            }
+            .code();
         }
         Ok(fb)
     }
@@ -389,7 +386,7 @@ mod tests {
         node: ActuatorsNode<LoopbackParticipant, ReadyTics>,
         escs: EmulatedEscs,
         esc_bus: LoopbackParticipant,
-        events: Vec<(EventLevel, u32, String)>,
+        events: Vec<(EventLevel, EventCode, String)>,
         index: u64,
     }
 
@@ -455,7 +452,7 @@ mod tests {
             }
         }
 
-        fn events_with(&self, code: u32) -> usize {
+        fn events_with(&self, code: EventCode) -> usize {
             self.events.iter().filter(|e| e.1 == code).count()
         }
     }
@@ -471,7 +468,7 @@ mod tests {
 
     fn arm() -> Vec<OperatorCommand> {
         vec![OperatorCommand {
-            command: operator_code::ARM,
+            command: OperatorCode::Arm.code(),
             ..OperatorCommand::default()
         }]
     }
@@ -490,7 +487,7 @@ mod tests {
             state: Some(state),
         });
         assert_eq!(fb.armed, 0);
-        assert_eq!(b.events_with(samples::event_code::ARM_REFUSED), 1);
+        assert_eq!(b.events_with(EventCode::ArmRefused), 1);
         assert!(
             b.events[0].2.contains("ESC of motor 1 lost"),
             "{:?}",
@@ -517,7 +514,7 @@ mod tests {
             state: Some(state),
         });
         assert_eq!(b.node.safety().state(), SafetyState::Armed);
-        assert_eq!(b.events_with(samples::event_code::ARMED), 1);
+        assert_eq!(b.events_with(EventCode::Armed), 1);
         for _ in 0..8 {
             b.tick(ActuatorsInput {
                 command: Some(old),
@@ -543,12 +540,7 @@ mod tests {
         for w in b.escs.commanded_rad_s(b.now()) {
             assert!((w - 300.0).abs() < 0.2, "{w}");
         }
-        assert_eq!(
-            b.events_with(samples::event_code::FAILSAFE),
-            0,
-            "{:?}",
-            b.events
-        );
+        assert_eq!(b.events_with(EventCode::Failsafe), 0, "{:?}", b.events);
     }
 
     /// Armed with no fresh command, the watchdog trips: failsafe, reported in the feedback
@@ -576,8 +568,8 @@ mod tests {
             fb = b.tick(ActuatorsInput::default());
         }
         assert_eq!(fb.failsafe, 1);
-        assert_eq!(fb.failsafe_reason, samples::failsafe_reason::COMMAND_STALE);
-        assert_eq!(b.events_with(samples::event_code::FAILSAFE), 1);
+        assert_eq!(fb.failsafe_reason, FailsafeBit::CommandStale.code());
+        assert_eq!(b.events_with(EventCode::Failsafe), 1);
         assert_eq!(b.escs.commanded_rad_s(b.now()), [0.0; 4]);
     }
 }
