@@ -19,12 +19,11 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use valhil_core::config::bounds::{RANGES, pattern_of};
 use valhil_core::config::Config;
+use valhil_core::config::bounds::{RANGES, pattern_of};
 
 fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../..")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
 fn read(rel: &str) -> String {
