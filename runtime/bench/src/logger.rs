@@ -29,6 +29,7 @@ use std::process::Command;
 
 use anyhow::{Context, Result};
 use serde::Serialize;
+use valhil_core::supervisor::{LoggerReport, RunSummary};
 
 /// One run's figures.
 #[derive(Debug, Clone, Serialize)]
@@ -120,15 +121,12 @@ fn one_run(
         if logger { "with" } else { "without" },
         String::from_utf8_lossy(&out.stderr)
     );
-    // The run's summary (valhil_core::supervisor::RunSummary) as JSON.
-    let s: serde_json::Value =
-        serde_json::from_slice(&out.stdout).context("reading the run's summary")?;
-    let jitter = |n: &str| s["loops"][n]["jitter_p99_us"].as_f64().unwrap_or(f64::NAN);
-    let misses = s["loops"]
-        .as_object()
-        .map_or(0, |m| m.values().filter_map(|l| l["misses"].as_u64()).sum());
-    let duration_s = s["duration_s"].as_f64().unwrap_or(f64::NAN);
-    let logger_samples = s["logger_samples"].as_u64();
+    let s = RunSummary::from_json(&String::from_utf8_lossy(&out.stdout))
+        .context("reading the run's summary")?;
+    let jitter = |n: &str| s.loops.get(n).map_or(f64::NAN, |l| l.jitter_p99_us);
+    let misses = s.loops.values().map(|l| l.misses).sum();
+    let duration_s = s.duration_s;
+    let logger_samples = s.logger_samples;
     let rrd_bytes = logger
         .then(|| std::fs::metadata(&rrd).ok().map(|m| m.len()))
         .flatten();
@@ -138,10 +136,10 @@ fn one_run(
         plant_jitter_p99_us: jitter("plant"),
         misses,
         logger_samples,
-        logger_lost_samples: s["logger_lost_samples"].as_u64(),
+        logger_lost_samples: s.logger_lost_samples,
         logger_samples_per_s: logger_samples.map(|n| n as f64 / duration_s.max(1e-9)),
-        logger_throughput_samples_per_busy_s: s["logger_throughput_samples_per_busy_s"].as_f64(),
-        logger_busy_pct: s["logger_busy_pct"].as_f64(),
+        logger_throughput_samples_per_busy_s: s.logger_throughput_samples_per_busy_s,
+        logger_busy_pct: s.logger_busy_pct,
         rrd_bytes,
     })
 }
@@ -500,12 +498,15 @@ pub fn bench_logger_same_run(
         }
         if let Some((child, lines)) = logger.take() {
             valhil_core::supervisor::terminate(&child.0);
+            // The report is the one line of JSON the logger prints (after `ready`).
             let report = lines
                 .map_while(Result::ok)
-                .find_map(|l| serde_json::from_str::<serde_json::Value>(&l).ok());
-            if let Some(r) = report {
-                logger_samples += r["samples"].as_u64().unwrap_or(0);
-                logger_lost += r["lost"].as_u64().unwrap_or(0);
+                .find(|l| l.trim_start().starts_with('{'));
+            if let Some(line) = report {
+                let r = LoggerReport::from_json(&line)
+                    .with_context(|| format!("phase {}: reading valhil-logger's report", p + 1))?;
+                logger_samples += r.samples;
+                logger_lost += r.lost;
             }
             drop(child);
         }

@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use serde::Serialize;
+use valhil_core::supervisor::RunSummary;
 
 /// One process of the run.
 #[derive(Debug, Clone, Serialize)]
@@ -68,7 +69,7 @@ pub struct SoakBench {
     /// The recording's growth over the run (bytes per minute).
     pub rrd_bytes_per_min: f64,
     /// The run's summary, whole.
-    pub summary: serde_json::Value,
+    pub summary: RunSummary,
 }
 
 /// `VmRSS` of a process (kB), or `None` when it is gone.
@@ -240,12 +241,12 @@ pub fn bench_soak(exe: &Path, dir: &Path, duration_s: f64) -> Result<SoakBench> 
         bytes: size(),
     });
     let out = reader.join().unwrap_or_default();
-    let summary: serde_json::Value = serde_json::from_str(&out)
+    let summary = RunSummary::from_json(&out)
         .map_err(|e| failed(&format!("printed no summary ({e}, exit {status})")))?;
     let processes = rss
         .into_iter()
         .map(|(name, (pid, start, end, span))| SoakProcess {
-            deadline_misses: summary["loops"][&name]["misses"].as_u64(),
+            deadline_misses: summary.loops.get(&name).map(|l| l.misses),
             rss_growth_mb_per_h: if span > 0.0 {
                 (end as f64 - start as f64) / 1024.0 / (span / 3600.0)
             } else {
@@ -266,12 +267,12 @@ pub fn bench_soak(exe: &Path, dir: &Path, duration_s: f64) -> Result<SoakBench> 
     };
     Ok(SoakBench {
         duration_s,
-        run_duration_s: summary["duration_s"].as_f64().unwrap_or(f64::NAN),
+        run_duration_s: summary.duration_s,
         exit_code: status.code(),
         processes,
-        lost_samples: summary["lost_samples"].as_u64().unwrap_or(0),
-        logger_lost_samples: summary["logger_lost_samples"].as_u64(),
-        logger_samples: summary["logger_samples"].as_u64(),
+        lost_samples: summary.lost_samples,
+        logger_lost_samples: summary.logger_lost_samples,
+        logger_samples: summary.logger_samples,
         rrd_size_per_minute: sizes,
         rrd_bytes_per_min,
         summary,

@@ -42,7 +42,6 @@ use rerun::external::re_uri::RedapUri;
 use rerun::log::{ChunkBatcherConfig, LogMsg};
 use rerun::sink::{FileSink, GrpcSink, GrpcSinkConnectionState, LogSink, SinkFlushError};
 use rerun::{RecordingStream, RecordingStreamBuilder, TimeColumn};
-use serde::Serialize;
 use valhil_core::ipc::samples::{
     ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId, OperatorCommand,
     PlantTruth, Sample, SetpointSample, StateEstimate, operator_code,
@@ -124,69 +123,9 @@ impl LoggerOptions {
     }
 }
 
-/// Samples received and lost on one stream.
-#[derive(Debug, Clone, Serialize, Default, PartialEq, Eq)]
-pub struct StreamCount {
-    /// Stream name (`state`, `health/control`, …).
-    pub stream: String,
-    /// Samples logged.
-    pub received: u64,
-    /// Samples lost (sequence gaps: a full subscriber buffer overwrote them).
-    pub lost: u64,
-}
-
-/// What the logger did, printed at exit.
-#[derive(Debug, Clone, Serialize, Default)]
-pub struct LoggerReport {
-    /// The file written.
-    pub rrd: PathBuf,
-    /// Samples logged, all streams.
-    pub samples: u64,
-    /// Samples lost, all streams: the subscribers' lost counts plus [`Self::unwritten`].
-    pub lost: u64,
-    /// Samples received that did not reach the file: once writing the `.rrd` failed (a full
-    /// disk), every sample after the last flush that completed.
-    pub unwritten: u64,
-    /// Why writing the `.rrd` failed, if it did (the file holds what was flushed before).
-    pub file_error: Option<String>,
-    /// Per stream.
-    pub streams: Vec<StreamCount>,
-    /// Wall time the logger ran (s).
-    pub elapsed_s: f64,
-    /// Time spent draining and sending, not sleeping (s).
-    pub busy_s: f64,
-    /// Samples logged per second of busy time: what the logger could sustain.
-    pub throughput_samples_per_busy_s: f64,
-}
-
-impl LoggerReport {
-    /// One line for the console.
-    pub fn render(&self) -> String {
-        format!(
-            "valhil-logger: {} samples in {:.1} s ({:.0} samples/s, busy {:.1} %: {:.0} samples per busy s), lost {} ({} not written{}) -> {}",
-            self.samples,
-            self.elapsed_s,
-            if self.elapsed_s > 0.0 {
-                self.samples as f64 / self.elapsed_s
-            } else {
-                0.0
-            },
-            if self.elapsed_s > 0.0 {
-                100.0 * self.busy_s / self.elapsed_s
-            } else {
-                0.0
-            },
-            self.throughput_samples_per_busy_s,
-            self.lost,
-            self.unwritten,
-            self.file_error
-                .as_ref()
-                .map(|e| format!(": {e}"))
-                .unwrap_or_default(),
-            self.rrd.display()
-        )
-    }
-}
+/// The logger's report and its per-stream counts: a contract with the supervisor, so the types
+/// live in `valhil-core` (the logger serialises them, `valhil run` deserialises them).
+pub use valhil_core::supervisor::summary::{LoggerReport, StreamCount};
 
 /// One stream of scalars: its subscriber, its entity paths and the samples gathered since the
 /// last batch.

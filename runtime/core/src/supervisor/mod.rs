@@ -13,8 +13,13 @@
 pub mod buslock;
 pub mod canlog;
 pub mod check;
+pub mod summary;
 
-use std::collections::HashMap;
+pub use summary::{
+    ContractError, LoggerReport, LoopSummary, RealtimeSummary, RrdStatus, RunSummary, StreamCount,
+};
+
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, IsTerminal, Write};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -25,7 +30,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use nalgebra::Vector3;
-use serde::Serialize;
 use valhil_controllers::mission::Phase;
 use valhil_drivers::can::{BusOptions, open_bus};
 use valhil_plant::params::Airframe;
@@ -123,134 +127,6 @@ pub fn error_exit_code(e: &anyhow::Error) -> i32 {
     } else {
         exit_code::ERROR
     }
-}
-
-/// Loop figures of one node in the summary.
-#[derive(Debug, Clone, Serialize, Default)]
-pub struct LoopSummary {
-    /// Measured rate (Hz).
-    pub rate_hz: f64,
-    /// Deadline misses.
-    pub misses: u64,
-    /// Wake jitter p99 (µs).
-    pub jitter_p99_us: f64,
-    /// Ticks run.
-    pub ticks: u64,
-    /// The loop thread's real-time setup as the kernel reported it to the node
-    /// (`[run.realtime.<node>]` applied); `None` when the node did not say.
-    pub realtime: Option<RealtimeSummary>,
-}
-
-/// A loop thread's scheduling as the kernel reports it (`sched_getscheduler`,
-/// `sched_getparam`, `sched_getaffinity`, `VmLck`).
-#[derive(Debug, Clone, Serialize, Default, PartialEq, Eq)]
-pub struct RealtimeSummary {
-    /// `SCHED_OTHER`, `SCHED_FIFO`, ...
-    pub policy: String,
-    /// Priority (0 under `SCHED_OTHER`).
-    pub priority: i32,
-    /// CPUs the thread may run on (0..=63).
-    pub affinity: Vec<usize>,
-    /// The node's memory is locked (mlockall).
-    pub mlockall: bool,
-}
-
-/// What `valhil run` prints at the end.
-#[derive(Debug, Clone, Serialize)]
-pub struct RunSummary {
-    /// `val` or `standard`.
-    pub airframe: Airframe,
-    /// Total mass flown (kg).
-    pub mass_kg: f64,
-    /// Payload (kg).
-    pub payload_kg: f64,
-    /// The bus used.
-    pub bus: String,
-    /// Service prefix of the run.
-    pub prefix: String,
-    /// Wall time (s).
-    pub duration_s: f64,
-    /// Reached the flight altitude.
-    pub reached_altitude: bool,
-    /// Highest altitude flown (m).
-    pub max_altitude_m: f64,
-    /// Altitude at the end (m).
-    pub final_altitude_m: f64,
-    /// RMS horizontal error over path and hold (m).
-    pub rms_xy_m: f64,
-    /// Max horizontal error (m).
-    pub max_xy_m: f64,
-    /// Max altitude deviation (m).
-    pub max_alt_dev_m: f64,
-    /// All criteria met.
-    pub tracks: bool,
-    /// The plant crashed.
-    pub crashed: bool,
-    /// Failsafes the actuator node entered.
-    pub failsafes: u32,
-    /// Node deaths seen, and restarts made.
-    pub node_failures: u32,
-    /// Restarts made.
-    pub restarts: u32,
-    /// Times a node stopped ticking for [`NODE_LIVENESS_TIMEOUT`] while its process was there
-    /// (hung, or stopped by SIGSTOP).
-    pub node_stalls: u32,
-    /// Commands the actuators refused: not from the control node this run started.
-    pub foreign_commands: u64,
-    /// Per node loop figures.
-    pub loops: HashMap<String, LoopSummary>,
-    /// CAN bus load, % of 1 Mbit/s, averaged over the run.
-    pub can_bus_load_pct: f64,
-    /// Frames seen on the bus.
-    pub can_frames: u64,
-    /// Frames the supervisor's bus participant lost (receive buffer overruns).
-    pub can_overruns: u64,
-    /// The run's CAN traffic in candump log format (`[run] candump`), replayable with canplayer.
-    pub candump: Option<PathBuf>,
-    /// Whole lines written to the candump log (only lines that reached the file).
-    pub candump_lines: u64,
-    /// Frames seen that the candump log lost: lines that could not be written (a full disk).
-    pub candump_lost_lines: u64,
-    /// Samples the supervisor's subscriptions lost.
-    pub lost_samples: u64,
-    /// End-to-end latency from state sample to command (median, µs).
-    pub state_to_command_median_us: f64,
-    /// The run folder (config, logs).
-    pub run_dir: PathBuf,
-    /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`), also when
-    /// it is only partly written (see [`Self::rrd_status`]).
-    pub rrd: Option<PathBuf>,
-    /// What the recording holds, when the logger ran: `complete`, `partial` (the logger died
-    /// or was killed before its report, or could not write everything: a full disk) or
-    /// `missing` (no file at all).
-    pub rrd_status: Option<RrdStatus>,
-    /// Samples the logger recorded, from its exit report.
-    pub logger_samples: Option<u64>,
-    /// Samples the logger lost, from its exit report: its subscribers' sequence gaps plus
-    /// [`Self::logger_unwritten_samples`].
-    pub logger_lost_samples: Option<u64>,
-    /// Samples the logger received but could not write to the file (a full disk).
-    pub logger_unwritten_samples: Option<u64>,
-    /// Samples the logger logged per second of its busy (not sleeping) time: what it could
-    /// sustain.
-    pub logger_throughput_samples_per_busy_s: Option<f64>,
-    /// Share of the run the logger was busy (%).
-    pub logger_busy_pct: Option<f64>,
-    /// Criteria used.
-    pub criteria: crate::config::Criteria,
-}
-
-/// What a run's `.rrd` file holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RrdStatus {
-    /// The logger stopped cleanly, reported, and wrote everything it received.
-    Complete,
-    /// The file holds only part of the run: the logger died or was killed before its report
-    /// (the file is readable up to its last flush), or it could not write everything.
-    Partial,
-    /// The logger ran but left no file.
-    Missing,
 }
 
 /// Reads the run's configuration and applies the overrides.
@@ -634,7 +510,7 @@ fn wait_or_kill(child: &mut Child, within: Duration) {
 /// its tick count.
 fn collect_health(
     subs: &mut [(NodeName, crate::ipc::services::SampleSubscriber<LoopHealth>)],
-    health: &mut HashMap<String, LoopSummary>,
+    health: &mut BTreeMap<String, LoopSummary>,
     mut fresh: impl FnMut(NodeName, u64),
 ) {
     for (n, sub) in subs {
@@ -842,7 +718,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut failures = 0u32;
     let mut restarts = 0u32;
     let mut latencies: Vec<u64> = Vec::new();
-    let mut health: HashMap<String, LoopSummary> = HashMap::new();
+    let mut health: BTreeMap<String, LoopSummary> = BTreeMap::new();
     let mut last_truth: Option<PlantTruth> = None;
     let mut max_z = 0.0f64;
     let mut fatal: Option<String> = None;
@@ -1064,31 +940,25 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     stop_all(&mut procs);
     // The logger last: it drains what the nodes sent last, finishes the file and reports.
     let mut rrd = None;
-    let mut logger_samples = None;
-    let mut logger_lost_samples = None;
-    let mut logger_throughput = None;
-    let mut logger_busy_pct = None;
-    let mut logger_unwritten = None;
+    let mut report: Option<LoggerReport> = None;
     let mut rrd_status = None;
     if let Some(mut l) = logger.take() {
         terminate(&l.child);
         wait_or_kill(&mut l.child, Duration::from_secs(20));
+        let mut lines = Vec::new();
         while let Ok(line) = l.lines.try_recv() {
-            if let Ok(doc) = serde_json::from_str::<serde_json::Value>(&line) {
-                logger_samples = doc["samples"].as_u64();
-                logger_lost_samples = doc["lost"].as_u64();
-                logger_unwritten = doc["unwritten"].as_u64();
-                logger_throughput = doc["throughput_samples_per_busy_s"].as_f64();
-                logger_busy_pct = match (doc["busy_s"].as_f64(), doc["elapsed_s"].as_f64()) {
-                    (Some(b), Some(e)) if e > 0.0 => Some(100.0 * b / e),
-                    _ => None,
-                };
-            }
+            lines.push(line);
         }
-        rrd_status = Some(if logger_samples.is_some() && logger_unwritten == Some(0) {
-            RrdStatus::Complete
-        } else {
-            RrdStatus::Partial
+        match LoggerReport::from_stdout_lines(lines) {
+            Ok(r) => report = r,
+            Err(e) => eprintln!(
+                "valhil run: warning: {e}; the counts of the recording {} are unknown",
+                l.rrd.display()
+            ),
+        }
+        rrd_status = Some(match &report {
+            Some(r) if r.wrote_everything() => RrdStatus::Complete,
+            _ => RrdStatus::Partial,
         });
         rrd = Some(l.rrd);
     } else if let Some(p) = logger_gone {
@@ -1170,113 +1040,15 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         run_dir,
         rrd,
         rrd_status,
-        logger_samples,
-        logger_lost_samples,
-        logger_unwritten_samples: logger_unwritten,
-        logger_throughput_samples_per_busy_s: logger_throughput,
-        logger_busy_pct,
+        logger_samples: report.as_ref().map(|r| r.samples),
+        logger_lost_samples: report.as_ref().map(|r| r.lost),
+        logger_unwritten_samples: report.as_ref().map(|r| r.unwritten),
+        logger_throughput_samples_per_busy_s: report
+            .as_ref()
+            .map(|r| r.throughput_samples_per_busy_s),
+        logger_busy_pct: report.as_ref().and_then(LoggerReport::busy_pct),
         criteria: cfg.criteria,
     })
-}
-
-impl RunSummary {
-    /// The exit status `valhil run` ends with for this summary (see [`exit_code`]).
-    pub fn exit_code(&self) -> i32 {
-        if self.crashed {
-            exit_code::CRASH
-        } else if self.failsafes > 0 {
-            exit_code::FAILSAFE
-        } else if self.node_failures > 0 || self.node_stalls > 0 {
-            exit_code::NODE_FAILURE
-        } else {
-            exit_code::OK
-        }
-    }
-
-    /// A readable summary.
-    pub fn render(&self) -> String {
-        let mut s = format!(
-            "valhil run: {} at {:.2} kg ({:.2} kg payload) on {} for {:.1} s\n  reached altitude: {}, tracks: {} (rms xy {:.3} m, max xy {:.3} m, max altitude deviation {:.3} m), crashed: {}\n  failsafes: {}, node failures: {}, restarts: {}\n  CAN bus load: {:.1} % of 1 Mbit/s ({} frames), state-to-command latency median {:.0} us, lost samples {}\n",
-            self.airframe,
-            self.mass_kg,
-            self.payload_kg,
-            self.bus,
-            self.duration_s,
-            self.reached_altitude,
-            self.tracks,
-            self.rms_xy_m,
-            self.max_xy_m,
-            self.max_alt_dev_m,
-            self.crashed,
-            self.failsafes,
-            self.node_failures,
-            self.restarts,
-            self.can_bus_load_pct,
-            self.can_frames,
-            self.state_to_command_median_us,
-            self.lost_samples
-        );
-        if self.node_stalls > 0 || self.foreign_commands > 0 {
-            s += &format!(
-                "  node stalls: {}, foreign commands refused: {}\n",
-                self.node_stalls, self.foreign_commands
-            );
-        }
-        let mut names: Vec<&String> = self.loops.keys().collect();
-        names.sort();
-        for n in names {
-            let l = &self.loops[n];
-            s += &format!(
-                "  {:<10} {:8.1} Hz  misses {:6}  jitter p99 {:8.1} us  ticks {}{}\n",
-                n,
-                l.rate_hz,
-                l.misses,
-                l.jitter_p99_us,
-                l.ticks,
-                l.realtime.as_ref().map_or(String::new(), |r| format!(
-                    "  {}{}",
-                    r.policy,
-                    if r.priority > 0 {
-                        format!(" {}", r.priority)
-                    } else {
-                        String::new()
-                    }
-                ))
-            );
-        }
-        s += &format!("  run folder: {}\n", self.run_dir.display());
-        if let Some(c) = &self.candump {
-            s += &format!(
-                "  CAN log: {} ({} frames{}; replay with `canplayer -I {} vcan0={}`)\n",
-                c.display(),
-                self.candump_lines,
-                if self.candump_lost_lines > 0 {
-                    format!(", {} lost: not written", self.candump_lost_lines)
-                } else {
-                    String::new()
-                },
-                c.display(),
-                crate::supervisor::canlog::candump_iface(&self.bus)
-            );
-        }
-        if let Some(rrd) = &self.rrd {
-            s += &format!(
-                "  recording{}: {} ({} samples, {} lost; view it with `rerun {}`)\n",
-                match self.rrd_status {
-                    Some(RrdStatus::Partial) => " (partial)",
-                    Some(RrdStatus::Missing) => " (missing: no file)",
-                    _ => "",
-                },
-                rrd.display(),
-                self.logger_samples
-                    .map_or_else(|| "?".to_string(), |n| n.to_string()),
-                self.logger_lost_samples
-                    .map_or_else(|| "?".to_string(), |n| n.to_string()),
-                rrd.display()
-            );
-        }
-        s
-    }
 }
 
 /// `valhil arm` / `valhil disarm`: publishes the request and waits until the actuator node's

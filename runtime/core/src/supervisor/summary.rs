@@ -1,0 +1,645 @@
+//! The contracts between the processes of a run, as types: what `valhil run` prints at the end
+//! ([`RunSummary`]) and what `valhil-logger --json` prints at exit ([`LoggerReport`]), each
+//! serialised by serde on the writing side and deserialised on the reading side (the
+//! supervisor reads the logger's report; the benchmarks read the summary), so that no process
+//! reads another's JSON by string keys.
+//!
+//! The JSON on the wire is what serde makes of these types: same keys, same nesting as the
+//! structs. A number that is not finite (NaN: no tracking samples, say) is written as `null`
+//! by `serde_json` and read back as NaN. Reading tolerates keys it does not know (a newer
+//! writer may add a figure without breaking an older reader) and refuses a missing one, naming
+//! it ([`ContractError`]), because a report without its counts cannot be trusted.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::{Deserialize, Deserializer, Serialize};
+use valhil_plant::params::Airframe;
+
+/// A document of another process that could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ContractError {
+    /// The JSON does not hold the document: not JSON, a field missing or of the wrong type.
+    /// `serde_json`'s message names the field and the place (`missing field `samples` at
+    /// line 1 column 40`).
+    #[error("{what}: {source}")]
+    Json {
+        /// Which document (`valhil-logger's report`, `valhil run's summary`).
+        what: &'static str,
+        /// What serde found wrong.
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+/// `null` (how `serde_json` writes NaN and the infinities) as NaN; a number as itself.
+fn f64_or_nan<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// Loop figures of one node in the summary.
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
+pub struct LoopSummary {
+    /// Measured rate (Hz).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub rate_hz: f64,
+    /// Deadline misses.
+    pub misses: u64,
+    /// Wake jitter p99 (µs).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub jitter_p99_us: f64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// The loop thread's real-time setup as the kernel reported it to the node
+    /// (`[run.realtime.<node>]` applied); `None` when the node did not say.
+    pub realtime: Option<RealtimeSummary>,
+}
+
+/// A loop thread's scheduling as the kernel reports it (`sched_getscheduler`,
+/// `sched_getparam`, `sched_getaffinity`, `VmLck`).
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq, Eq)]
+pub struct RealtimeSummary {
+    /// `SCHED_OTHER`, `SCHED_FIFO`, ...
+    pub policy: String,
+    /// Priority (0 under `SCHED_OTHER`).
+    pub priority: i32,
+    /// CPUs the thread may run on (0..=63).
+    pub affinity: Vec<usize>,
+    /// The node's memory is locked (mlockall).
+    pub mlockall: bool,
+}
+
+/// What `valhil run` prints at the end (`--json`: this, serialised by serde; read back with
+/// [`RunSummary::from_json`]).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RunSummary {
+    /// `val` or `standard`.
+    pub airframe: Airframe,
+    /// Total mass flown (kg).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub mass_kg: f64,
+    /// Payload (kg).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub payload_kg: f64,
+    /// The bus used.
+    pub bus: String,
+    /// Service prefix of the run.
+    pub prefix: String,
+    /// Wall time (s).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub duration_s: f64,
+    /// Reached the flight altitude.
+    pub reached_altitude: bool,
+    /// Highest altitude flown (m).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub max_altitude_m: f64,
+    /// Altitude at the end (m).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub final_altitude_m: f64,
+    /// RMS horizontal error over path and hold (m).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub rms_xy_m: f64,
+    /// Max horizontal error (m).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub max_xy_m: f64,
+    /// Max altitude deviation (m).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub max_alt_dev_m: f64,
+    /// All criteria met.
+    pub tracks: bool,
+    /// The plant crashed.
+    pub crashed: bool,
+    /// Failsafes the actuator node entered.
+    pub failsafes: u32,
+    /// Node deaths seen, and restarts made.
+    pub node_failures: u32,
+    /// Restarts made.
+    pub restarts: u32,
+    /// Times a node stopped ticking for [`super::NODE_LIVENESS_TIMEOUT`] while its process was there
+    /// (hung, or stopped by SIGSTOP).
+    pub node_stalls: u32,
+    /// Commands the actuators refused: not from the control node this run started.
+    pub foreign_commands: u64,
+    /// Per node loop figures.
+    pub loops: BTreeMap<String, LoopSummary>,
+    /// CAN bus load, % of 1 Mbit/s, averaged over the run.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub can_bus_load_pct: f64,
+    /// Frames seen on the bus.
+    pub can_frames: u64,
+    /// Frames the supervisor's bus participant lost (receive buffer overruns).
+    pub can_overruns: u64,
+    /// The run's CAN traffic in candump log format (`[run] candump`), replayable with canplayer.
+    pub candump: Option<PathBuf>,
+    /// Whole lines written to the candump log (only lines that reached the file).
+    pub candump_lines: u64,
+    /// Frames seen that the candump log lost: lines that could not be written (a full disk).
+    pub candump_lost_lines: u64,
+    /// Samples the supervisor's subscriptions lost.
+    pub lost_samples: u64,
+    /// End-to-end latency from state sample to command (median, µs).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub state_to_command_median_us: f64,
+    /// The run folder (config, logs).
+    pub run_dir: PathBuf,
+    /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`), also when
+    /// it is only partly written (see [`Self::rrd_status`]).
+    pub rrd: Option<PathBuf>,
+    /// What the recording holds, when the logger ran: `complete`, `partial` (the logger died
+    /// or was killed before its report, or could not write everything: a full disk) or
+    /// `missing` (no file at all).
+    pub rrd_status: Option<RrdStatus>,
+    /// Samples the logger recorded, from its exit report.
+    pub logger_samples: Option<u64>,
+    /// Samples the logger lost, from its exit report: its subscribers' sequence gaps plus
+    /// [`Self::logger_unwritten_samples`].
+    pub logger_lost_samples: Option<u64>,
+    /// Samples the logger received but could not write to the file (a full disk).
+    pub logger_unwritten_samples: Option<u64>,
+    /// Samples the logger logged per second of its busy (not sleeping) time: what it could
+    /// sustain.
+    pub logger_throughput_samples_per_busy_s: Option<f64>,
+    /// Share of the run the logger was busy (%).
+    pub logger_busy_pct: Option<f64>,
+    /// Criteria used.
+    pub criteria: crate::config::Criteria,
+}
+
+/// What a run's `.rrd` file holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RrdStatus {
+    /// The logger stopped cleanly, reported, and wrote everything it received.
+    Complete,
+    /// The file holds only part of the run: the logger died or was killed before its report
+    /// (the file is readable up to its last flush), or it could not write everything.
+    Partial,
+    /// The logger ran but left no file.
+    Missing,
+}
+
+impl RunSummary {
+    /// Reads a summary from its JSON (`valhil run --json`). Keys it does not know are
+    /// ignored; a missing one is an error naming it; a value of the wrong type, an error naming
+    /// the type expected and where.
+    pub fn from_json(json: &str) -> Result<Self, ContractError> {
+        serde_json::from_str(json).map_err(|source| ContractError::Json {
+            what: "valhil run's summary",
+            source,
+        })
+    }
+
+    /// The exit status `valhil run` ends with for this summary (see [`super::exit_code`]).
+    pub fn exit_code(&self) -> i32 {
+        if self.crashed {
+            super::exit_code::CRASH
+        } else if self.failsafes > 0 {
+            super::exit_code::FAILSAFE
+        } else if self.node_failures > 0 || self.node_stalls > 0 {
+            super::exit_code::NODE_FAILURE
+        } else {
+            super::exit_code::OK
+        }
+    }
+
+    /// A readable summary.
+    pub fn render(&self) -> String {
+        let mut s = format!(
+            "valhil run: {} at {:.2} kg ({:.2} kg payload) on {} for {:.1} s\n  reached altitude: {}, tracks: {} (rms xy {:.3} m, max xy {:.3} m, max altitude deviation {:.3} m), crashed: {}\n  failsafes: {}, node failures: {}, restarts: {}\n  CAN bus load: {:.1} % of 1 Mbit/s ({} frames), state-to-command latency median {:.0} us, lost samples {}\n",
+            self.airframe,
+            self.mass_kg,
+            self.payload_kg,
+            self.bus,
+            self.duration_s,
+            self.reached_altitude,
+            self.tracks,
+            self.rms_xy_m,
+            self.max_xy_m,
+            self.max_alt_dev_m,
+            self.crashed,
+            self.failsafes,
+            self.node_failures,
+            self.restarts,
+            self.can_bus_load_pct,
+            self.can_frames,
+            self.state_to_command_median_us,
+            self.lost_samples
+        );
+        if self.node_stalls > 0 || self.foreign_commands > 0 {
+            s += &format!(
+                "  node stalls: {}, foreign commands refused: {}\n",
+                self.node_stalls, self.foreign_commands
+            );
+        }
+        let mut names: Vec<&String> = self.loops.keys().collect();
+        names.sort();
+        for n in names {
+            let l = &self.loops[n];
+            s += &format!(
+                "  {:<10} {:8.1} Hz  misses {:6}  jitter p99 {:8.1} us  ticks {}{}\n",
+                n,
+                l.rate_hz,
+                l.misses,
+                l.jitter_p99_us,
+                l.ticks,
+                l.realtime.as_ref().map_or(String::new(), |r| format!(
+                    "  {}{}",
+                    r.policy,
+                    if r.priority > 0 {
+                        format!(" {}", r.priority)
+                    } else {
+                        String::new()
+                    }
+                ))
+            );
+        }
+        s += &format!("  run folder: {}\n", self.run_dir.display());
+        if let Some(c) = &self.candump {
+            s += &format!(
+                "  CAN log: {} ({} frames{}; replay with `canplayer -I {} vcan0={}`)\n",
+                c.display(),
+                self.candump_lines,
+                if self.candump_lost_lines > 0 {
+                    format!(", {} lost: not written", self.candump_lost_lines)
+                } else {
+                    String::new()
+                },
+                c.display(),
+                super::canlog::candump_iface(&self.bus)
+            );
+        }
+        if let Some(rrd) = &self.rrd {
+            s += &format!(
+                "  recording{}: {} ({} samples, {} lost; view it with `rerun {}`)\n",
+                match self.rrd_status {
+                    Some(RrdStatus::Partial) => " (partial)",
+                    Some(RrdStatus::Missing) => " (missing: no file)",
+                    _ => "",
+                },
+                rrd.display(),
+                self.logger_samples
+                    .map_or_else(|| "?".to_string(), |n| n.to_string()),
+                self.logger_lost_samples
+                    .map_or_else(|| "?".to_string(), |n| n.to_string()),
+                rrd.display()
+            );
+        }
+        s
+    }
+}
+
+/// Samples received and lost on one stream of the logger.
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq, Eq)]
+pub struct StreamCount {
+    /// Stream name (`state`, `health/control`, …).
+    pub stream: String,
+    /// Samples logged.
+    pub received: u64,
+    /// Samples lost (sequence gaps: a full subscriber buffer overwrote them).
+    pub lost: u64,
+}
+
+/// What the logger did, printed at exit (`valhil-logger --json`: one line of JSON on stdout,
+/// read by the supervisor with [`LoggerReport::from_json`]).
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
+pub struct LoggerReport {
+    /// The file written.
+    pub rrd: PathBuf,
+    /// Samples logged, all streams.
+    pub samples: u64,
+    /// Samples lost, all streams: the subscribers' lost counts plus [`Self::unwritten`].
+    pub lost: u64,
+    /// Samples received that did not reach the file: once writing the `.rrd` failed (a full
+    /// disk), every sample after the last flush that completed.
+    pub unwritten: u64,
+    /// Why writing the `.rrd` failed, if it did (the file holds what was flushed before).
+    pub file_error: Option<String>,
+    /// Per stream.
+    pub streams: Vec<StreamCount>,
+    /// Wall time the logger ran (s).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub elapsed_s: f64,
+    /// Time spent draining and sending, not sleeping (s).
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub busy_s: f64,
+    /// Samples logged per second of busy time: what the logger could sustain.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub throughput_samples_per_busy_s: f64,
+}
+
+impl LoggerReport {
+    /// Reads a report from its JSON. Keys it does not know are ignored; a missing one is an
+    /// error naming it; a value of the wrong type, an error naming the type expected and where.
+    ///
+    /// ```
+    /// use valhil_core::supervisor::summary::LoggerReport;
+    /// let r = LoggerReport::from_json(r#"{"rrd":"a.rrd","samples":3,"lost":0,"unwritten":0,
+    ///     "file_error":null,"streams":[],"elapsed_s":1.0,"busy_s":0.25,
+    ///     "throughput_samples_per_busy_s":12.0,"a_newer_figure":1}"#).unwrap();
+    /// assert_eq!(r.samples, 3);
+    /// assert_eq!(r.busy_pct(), Some(25.0));
+    /// let e = LoggerReport::from_json(r#"{"rrd":"a.rrd","lost":0}"#).unwrap_err();
+    /// assert!(e.to_string().contains("missing field `samples`"), "{e}");
+    /// ```
+    pub fn from_json(json: &str) -> Result<Self, ContractError> {
+        serde_json::from_str(json).map_err(|source| ContractError::Json {
+            what: "valhil-logger's report",
+            source,
+        })
+    }
+
+    /// The report among the lines `valhil-logger --json` printed on stdout: the last line that
+    /// is a JSON object (the others, `ready` and `flushed <n>`, are not JSON). `Ok(None)` when
+    /// there is none (the logger died before its report).
+    pub fn from_stdout_lines(
+        lines: impl IntoIterator<Item = String>,
+    ) -> Result<Option<Self>, ContractError> {
+        lines
+            .into_iter()
+            .filter(|l| l.trim_start().starts_with('{'))
+            .last()
+            .map(|l| Self::from_json(&l))
+            .transpose()
+    }
+
+    /// The share of its run the logger was busy (%), `None` when it ran no time at all.
+    pub fn busy_pct(&self) -> Option<f64> {
+        (self.elapsed_s > 0.0).then(|| 100.0 * self.busy_s / self.elapsed_s)
+    }
+
+    /// Whether everything the logger received reached the file.
+    pub fn wrote_everything(&self) -> bool {
+        self.unwritten == 0
+    }
+
+    /// One line for the console.
+    pub fn render(&self) -> String {
+        format!(
+            "valhil-logger: {} samples in {:.1} s ({:.0} samples/s, busy {:.1} %: {:.0} samples per busy s), lost {} ({} not written{}) -> {}",
+            self.samples,
+            self.elapsed_s,
+            if self.elapsed_s > 0.0 {
+                self.samples as f64 / self.elapsed_s
+            } else {
+                0.0
+            },
+            if self.elapsed_s > 0.0 {
+                100.0 * self.busy_s / self.elapsed_s
+            } else {
+                0.0
+            },
+            self.throughput_samples_per_busy_s,
+            self.lost,
+            self.unwritten,
+            self.file_error
+                .as_ref()
+                .map(|e| format!(": {e}"))
+                .unwrap_or_default(),
+            self.rrd.display()
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn summary() -> RunSummary {
+        let mut loops = BTreeMap::new();
+        loops.insert(
+            "control".to_string(),
+            LoopSummary {
+                rate_hz: 499.5,
+                misses: 3,
+                jitter_p99_us: 41.25,
+                ticks: 12_000,
+                realtime: Some(RealtimeSummary {
+                    policy: "SCHED_FIFO".into(),
+                    priority: 80,
+                    affinity: vec![1],
+                    mlockall: true,
+                }),
+            },
+        );
+        loops.insert("plant".to_string(), LoopSummary::default());
+        RunSummary {
+            airframe: Airframe::Val,
+            mass_kg: 3.37,
+            payload_kg: 1.37,
+            bus: "shm:t".into(),
+            prefix: "run1".into(),
+            duration_s: 62.5,
+            reached_altitude: true,
+            max_altitude_m: 2.01,
+            final_altitude_m: 1.99,
+            rms_xy_m: 0.031,
+            max_xy_m: 0.12,
+            max_alt_dev_m: 0.05,
+            tracks: true,
+            crashed: false,
+            failsafes: 1,
+            node_failures: 2,
+            restarts: 2,
+            node_stalls: 1,
+            foreign_commands: 7,
+            loops,
+            can_bus_load_pct: 31.5,
+            can_frames: 250_000,
+            can_overruns: 0,
+            candump: Some("/tmp/x.candump".into()),
+            candump_lines: 250_000,
+            candump_lost_lines: 0,
+            lost_samples: 0,
+            state_to_command_median_us: 180.0,
+            run_dir: "/tmp/run".into(),
+            rrd: Some("/tmp/x.rrd".into()),
+            rrd_status: Some(RrdStatus::Partial),
+            logger_samples: Some(1_000_000),
+            logger_lost_samples: Some(4),
+            logger_unwritten_samples: Some(0),
+            logger_throughput_samples_per_busy_s: Some(1.5e5),
+            logger_busy_pct: Some(3.1),
+            criteria: crate::config::Criteria::default(),
+        }
+    }
+
+    fn report() -> LoggerReport {
+        LoggerReport {
+            rrd: "/tmp/x.rrd".into(),
+            samples: 10,
+            lost: 1,
+            unwritten: 0,
+            file_error: None,
+            streams: vec![StreamCount {
+                stream: "state".into(),
+                received: 10,
+                lost: 1,
+            }],
+            elapsed_s: 2.0,
+            busy_s: 0.5,
+            throughput_samples_per_busy_s: 20.0,
+        }
+    }
+
+    /// A summary serialised and read back is the same summary, and serialises to the same
+    /// bytes again.
+    #[test]
+    fn a_summary_round_trips() {
+        let s = summary();
+        let json = serde_json::to_string_pretty(&s).unwrap();
+        let back = RunSummary::from_json(&json).unwrap();
+        assert_eq!(back, s);
+        assert_eq!(serde_json::to_string_pretty(&back).unwrap(), json);
+    }
+
+    /// NaN (no tracking samples) goes out as `null`, as before, and comes back as NaN.
+    #[test]
+    fn nan_figures_round_trip_as_null() {
+        let mut s = summary();
+        s.rms_xy_m = f64::NAN;
+        s.max_xy_m = f64::NAN;
+        let json = serde_json::to_string(&s).unwrap();
+        assert!(json.contains(r#""rms_xy_m":null"#), "{json}");
+        let back = RunSummary::from_json(&json).unwrap();
+        assert!(back.rms_xy_m.is_nan() && back.max_xy_m.is_nan());
+        assert_eq!(back.max_alt_dev_m, s.max_alt_dev_m);
+        assert_eq!(serde_json::to_string(&back).unwrap(), json);
+    }
+
+    /// The keys of the summary on the wire, in order: what `valhil run --json` printed before
+    /// the summary became a shared type (scripts and the HIL tests read these names).
+    #[test]
+    fn the_summary_keeps_its_keys() {
+        let v = serde_json::to_value(summary()).unwrap();
+        let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        let mut want = vec![
+            "airframe",
+            "mass_kg",
+            "payload_kg",
+            "bus",
+            "prefix",
+            "duration_s",
+            "reached_altitude",
+            "max_altitude_m",
+            "final_altitude_m",
+            "rms_xy_m",
+            "max_xy_m",
+            "max_alt_dev_m",
+            "tracks",
+            "crashed",
+            "failsafes",
+            "node_failures",
+            "restarts",
+            "node_stalls",
+            "foreign_commands",
+            "loops",
+            "can_bus_load_pct",
+            "can_frames",
+            "can_overruns",
+            "candump",
+            "candump_lines",
+            "candump_lost_lines",
+            "lost_samples",
+            "state_to_command_median_us",
+            "run_dir",
+            "rrd",
+            "rrd_status",
+            "logger_samples",
+            "logger_lost_samples",
+            "logger_unwritten_samples",
+            "logger_throughput_samples_per_busy_s",
+            "logger_busy_pct",
+            "criteria",
+        ];
+        let mut got = keys.clone();
+        got.sort_unstable();
+        want.sort_unstable();
+        assert_eq!(got, want);
+        let lp = &v["loops"]["control"];
+        let mut lk: Vec<&str> = lp.as_object().unwrap().keys().map(String::as_str).collect();
+        lk.sort_unstable();
+        assert_eq!(
+            lk,
+            ["jitter_p99_us", "misses", "rate_hz", "realtime", "ticks"]
+        );
+        assert_eq!(v["rrd_status"], "partial");
+        assert_eq!(v["airframe"], "val");
+    }
+
+    /// The logger's report round-trips, and its keys are the ones the logger always wrote.
+    #[test]
+    fn a_logger_report_round_trips() {
+        let r = report();
+        let json = serde_json::to_string(&r).unwrap();
+        assert_eq!(
+            json,
+            r#"{"rrd":"/tmp/x.rrd","samples":10,"lost":1,"unwritten":0,"file_error":null,"streams":[{"stream":"state","received":10,"lost":1}],"elapsed_s":2.0,"busy_s":0.5,"throughput_samples_per_busy_s":20.0}"#
+        );
+        assert_eq!(LoggerReport::from_json(&json).unwrap(), r);
+        assert_eq!(r.busy_pct(), Some(25.0));
+    }
+
+    /// A key the supervisor does not know (a newer logger's figure) is ignored: the counts
+    /// it does know are not lost over it.
+    #[test]
+    fn an_unknown_key_in_the_logger_report_is_tolerated() {
+        let mut v = serde_json::to_value(report()).unwrap();
+        v["a_newer_figure"] = serde_json::json!(42);
+        let r = LoggerReport::from_json(&v.to_string()).unwrap();
+        assert_eq!(r, report());
+    }
+
+    /// A key the report must have, missing, is an error that names the key and the document.
+    #[test]
+    fn a_missing_key_in_the_logger_report_is_named() {
+        for key in ["samples", "lost", "unwritten", "streams", "busy_s"] {
+            let mut v = serde_json::to_value(report()).unwrap();
+            v.as_object_mut().unwrap().remove(key);
+            let e = LoggerReport::from_json(&v.to_string()).unwrap_err();
+            let msg = e.to_string();
+            assert!(msg.contains(&format!("missing field `{key}`")), "{msg}");
+            assert!(msg.starts_with("valhil-logger's report"), "{msg}");
+        }
+        // `file_error` is optional: absent is no error.
+        let mut v = serde_json::to_value(report()).unwrap();
+        v.as_object_mut().unwrap().remove("file_error");
+        assert_eq!(LoggerReport::from_json(&v.to_string()).unwrap(), report());
+    }
+
+    /// A value of the wrong type is an error naming the type expected.
+    #[test]
+    fn a_mistyped_value_in_the_logger_report_is_an_error() {
+        let mut v = serde_json::to_value(report()).unwrap();
+        v["samples"] = serde_json::json!("many");
+        let e = LoggerReport::from_json(&v.to_string()).unwrap_err();
+        assert!(e.to_string().contains("expected u64"), "{e}");
+    }
+
+    /// Among the logger's stdout lines, the report is the JSON line; `ready` and progress
+    /// lines are skipped; no JSON line is no report; a broken one is an error.
+    #[test]
+    fn the_report_is_found_among_the_logger_lines() {
+        let json = serde_json::to_string(&report()).unwrap();
+        let lines = ["ready".to_string(), "flushed 10".into(), json];
+        assert_eq!(
+            LoggerReport::from_stdout_lines(lines).unwrap(),
+            Some(report())
+        );
+        assert_eq!(
+            LoggerReport::from_stdout_lines(["ready".to_string()]).unwrap(),
+            None
+        );
+        let e = LoggerReport::from_stdout_lines(["ready".to_string(), r#"{"rrd":"x""#.into()])
+            .unwrap_err();
+        assert!(e.to_string().starts_with("valhil-logger's report"), "{e}");
+    }
+
+    /// A summary without a key it must have is refused, naming the key.
+    #[test]
+    fn a_missing_key_in_the_summary_is_named() {
+        let mut v = serde_json::to_value(summary()).unwrap();
+        v.as_object_mut().unwrap().remove("duration_s");
+        let e = RunSummary::from_json(&v.to_string()).unwrap_err();
+        assert!(e.to_string().contains("missing field `duration_s`"), "{e}");
+    }
+}
