@@ -264,7 +264,7 @@ pub fn service_name(prefix: &str, stream: Stream) -> String {
 /// `/dev/shm` and `/tmp/iceoryx2` starts with it.
 ///
 /// ```
-/// assert_eq!(crate::ipc::services::file_prefix("run42"), "valhil_run42_");
+/// assert_eq!(valhil_core::ipc::services::file_prefix("run42"), "valhil_run42_");
 /// ```
 pub fn file_prefix(prefix: &str) -> String {
     format!("{SERVICE_ROOT}_{prefix}_")
