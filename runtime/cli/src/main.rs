@@ -558,12 +558,16 @@ fn main() -> Result<()> {
             let mut ctx = valhil_core::nodes::NodeContext::new(cfg, &prefix, name, stop)?;
             valhil_core::nodes::run_node(&mut ctx, name, tic_port)
         }
-        Command::Arm { prefix } => {
-            valhil_core::supervisor::operator(&prefix, true, std::time::Duration::from_secs(5))
-        }
-        Command::Disarm { prefix } => {
-            valhil_core::supervisor::operator(&prefix, false, std::time::Duration::from_secs(5))
-        }
+        Command::Arm { prefix } => valhil_core::supervisor::operator(
+            &prefix,
+            true,
+            valhil_core::supervisor::OPERATOR_CONFIRM_TIMEOUT,
+        ),
+        Command::Disarm { prefix } => valhil_core::supervisor::operator(
+            &prefix,
+            false,
+            valhil_core::supervisor::OPERATOR_CONFIRM_TIMEOUT,
+        ),
         Command::Clean { prefix, json } => {
             let r = valhil_core::ipc::services::clean(prefix.as_deref());
             if json {

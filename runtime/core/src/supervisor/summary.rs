@@ -16,6 +16,8 @@ use std::path::PathBuf;
 use serde::{Deserialize, Deserializer, Serialize};
 use valhil_plant::params::Airframe;
 
+use crate::ipc::samples::LoopHealth;
+
 /// A document of another process that could not be read.
 #[derive(Debug, thiserror::Error)]
 pub enum ContractError {
@@ -53,6 +55,36 @@ pub struct LoopSummary {
     /// The loop thread's real-time setup as the kernel reported it to the node
     /// (`[run.realtime.<node>]` applied); `None` when the node did not say.
     pub realtime: Option<RealtimeSummary>,
+}
+
+impl LoopSummary {
+    /// The figures of a node's loop health sample.
+    ///
+    /// ```
+    /// use valhil_core::ipc::samples::LoopHealth;
+    /// use valhil_core::supervisor::LoopSummary;
+    /// let mut h = LoopHealth::default();
+    /// h.ticks = 10;
+    /// h.jitter.p99_ns = 1500;
+    /// h.rt_policy = -1;
+    /// let l = LoopSummary::from_health(&h);
+    /// assert_eq!((l.ticks, l.jitter_p99_us), (10, 1.5));
+    /// assert!(l.realtime.is_none(), "a node that did not report its scheduling");
+    /// ```
+    pub fn from_health(h: &LoopHealth) -> Self {
+        Self {
+            rate_hz: h.measured_rate_hz,
+            misses: h.deadline_misses,
+            jitter_p99_us: h.jitter.p99_ns as f64 / 1000.0,
+            ticks: h.ticks,
+            realtime: (h.rt_policy >= 0).then(|| RealtimeSummary {
+                policy: crate::rtloop::sched_policy_name(h.rt_policy).to_string(),
+                priority: h.rt_priority,
+                affinity: crate::rtloop::cpus_of_mask(h.rt_affinity_mask),
+                mlockall: h.rt_mlocked != 0,
+            }),
+        }
+    }
 }
 
 /// A loop thread's scheduling as the kernel reports it (`sched_getscheduler`,

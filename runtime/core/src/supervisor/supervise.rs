@@ -1,0 +1,614 @@
+//! The supervise loop of `valhil run`: resolves the config, takes the bus, starts the logger
+//! and the nodes, watches the run through its services (restarting dead or stalled nodes when
+//! the config says so), stops everything and builds the [`RunSummary`].
+
+use std::collections::BTreeMap;
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use nalgebra::Vector3;
+use valhil_controllers::mission::Phase;
+use valhil_drivers::can::{BusOptions, open_bus};
+
+use super::canlog::{CanWatcher, candump_iface};
+use super::process::{
+    NodeProc, Spawner, launch, restart_node, spawn_logger, stop_all, wait_or_kill,
+};
+use super::{
+    FOREIGN_CONTROLLER_LISTEN, FOREIGN_CONTROLLER_POLL, LIVE_STATUS_PERIOD, LOGGER_FINISH_GRACE,
+    LoggerReport, LoopSummary, NODE_LIVENESS_TIMEOUT, NODE_START_TIMEOUT, NodeFailedAtStart,
+    RrdStatus, RunOptions, RunSummary, SIM_TOML, STOP_GRACE, SUPERVISE_PERIOD, StartRefused,
+    terminate,
+};
+use crate::config::{Config, RestartPolicy};
+use crate::ipc::samples::{
+    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, NodeId, PlantTruth,
+    SetpointSample, event_code,
+};
+use crate::ipc::services::{ServiceSet, Stream};
+use crate::metrics::{SaturationFlags, TrackingMetrics, judge};
+use crate::nodes::{NodeName, run_mass_kg};
+
+/// Reads the run's configuration and applies the overrides.
+pub fn resolve_config(opts: &RunOptions) -> Result<Config> {
+    let mut cfg = match &opts.config {
+        Some(p) => Config::load(p).with_context(|| format!("reading config {}", p.display()))?,
+        None => Config::from_toml_str(SIM_TOML, "deploy/sim.toml (built in)")?,
+    };
+    if let Some(a) = opts.airframe {
+        cfg.run.airframe = a;
+    }
+    if let Some(p) = opts.payload_kg {
+        cfg.run.payload_kg = p;
+    }
+    if let Some(b) = &opts.bus {
+        cfg.run.bus = b.clone();
+    }
+    if cfg.run.prefix.is_empty() {
+        cfg.run.prefix = format!("run{}", std::process::id());
+    }
+    cfg.validate()
+        .map_err(anyhow::Error::msg)
+        .context("command-line overrides")?;
+    Ok(cfg)
+}
+
+/// `YYYYMMDDTHHMMSSZ` for now, UTC.
+pub fn utc_stamp() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs()) as i64;
+    let days = secs.div_euclid(86_400);
+    let rem = secs.rem_euclid(86_400);
+    // Civil from days (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+/// Keeps the newest loop health of each node, and hands `fresh` each node that sent one with
+/// its tick count.
+fn collect_health(
+    subs: &mut [(NodeName, crate::ipc::services::SampleSubscriber<LoopHealth>)],
+    health: &mut BTreeMap<String, LoopSummary>,
+    mut fresh: impl FnMut(NodeName, u64),
+) {
+    for (n, sub) in subs {
+        if let Ok(Some(h)) = sub.latest() {
+            fresh(*n, h.ticks);
+            health.insert(n.name().to_string(), LoopSummary::from_health(&h));
+        }
+    }
+}
+
+/// Refuses a bus spec that cannot carry frames between the processes of a run
+/// (`loopback:<name>` is a hub inside one process).
+pub fn check_multiprocess_bus(bus: &str) -> Result<()> {
+    use valhil_drivers::can::BusSpec;
+    let spec: BusSpec = bus
+        .parse()
+        .with_context(|| format!("config key run.bus (or --bus) `{bus}`"))?;
+    anyhow::ensure!(
+        !matches!(spec, BusSpec::Loopback(_)),
+        "run.bus (or --bus) `{bus}`: a loopback bus lives inside one process and cannot carry frames between the run's node processes; use shm:<name> (or vcan0, can0)"
+    );
+    Ok(())
+}
+
+/// Runs a whole HIL run and returns its summary. `stop` ends it early (Ctrl-C).
+pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
+    if let Some(d) = opts.duration_s
+        && !(d.is_finite() && d > 0.0)
+    {
+        return Err(
+            anyhow::anyhow!("--duration {d}: must be a finite number of seconds > 0")
+                .context(StartRefused),
+        );
+    }
+    let cfg = resolve_config(opts).context(StartRefused)?;
+    check_multiprocess_bus(&cfg.run.bus).context(StartRefused)?;
+    let prefix = cfg.run.prefix.clone();
+    if let Some(why) = crate::nodes::cannot_take_off(&cfg) {
+        eprintln!("valhil run: warning: {why}");
+    }
+    // One controller per bus, held until this function returns (or the process dies).
+    let _bus_lock = crate::supervisor::buslock::BusLock::acquire(&cfg.run.bus, &prefix)
+        .map_err(anyhow::Error::from)
+        .context(StartRefused)?;
+    // Absolute, so that the summary's paths name the files wherever it is read.
+    let absolute =
+        |p: PathBuf| std::path::absolute(&p).with_context(|| format!("resolving {}", p.display()));
+    let run_dir = absolute(PathBuf::from("runs").join(format!(
+        "{}-{}",
+        utc_stamp(),
+        cfg.run.airframe.name()
+    )))?;
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let config_path = run_dir.join("config.toml");
+    std::fs::write(&config_path, toml::to_string_pretty(&cfg)?)
+        .with_context(|| format!("writing {}", config_path.display()))?;
+    let exe = std::env::current_exe().context("finding the valhil executable")?;
+
+    let services = ServiceSet::builder()
+        .prefix(&prefix)
+        .node_name("valhil-run")
+        .subscriber_buffer(512)
+        .build()
+        .with_context(|| format!("opening the services of run `{prefix}`"))?;
+    let mut truth_sub = services.subscriber::<PlantTruth>(Stream::Truth)?;
+    let mut sp_sub = services.subscriber::<SetpointSample>(Stream::Setpoint)?;
+    let mut cmd_sub = services.subscriber::<ActuatorCommand>(Stream::Command)?;
+    let mut fb_sub = services.subscriber::<ActuatorFeedback>(Stream::Feedback)?;
+    let mut ev_sub = services.subscriber::<Event>(Stream::Events)?;
+    let mut ev_pub = services.publisher::<Event>(Stream::Events)?;
+    let mut report = |level: EventLevel, code: u32, text: &str| {
+        eprintln!("valhil run: {text}");
+        let _ = ev_pub.publish_stamped(Event::new(level, code, NodeId::Supervisor, text));
+    };
+    let nodes = [
+        NodeName::Plant,
+        NodeName::Sensors,
+        NodeName::Control,
+        NodeName::Actuators,
+    ];
+    let mut health_subs = Vec::new();
+    for n in nodes {
+        let id = match n {
+            NodeName::Plant => NodeId::Plant,
+            NodeName::Sensors => NodeId::Sensors,
+            NodeName::Control => NodeId::Control,
+            NodeName::Actuators => NodeId::Actuators,
+        };
+        health_subs.push((n, services.subscriber::<LoopHealth>(Stream::Health(id))?));
+    }
+    let bus = open_bus(&cfg.run.bus, &BusOptions::default())
+        .with_context(|| format!("opening CAN bus `{}` to watch it", cfg.run.bus))?;
+    let candump_path = match (cfg.run.candump, &opts.candump) {
+        (false, _) => None,
+        (true, Some(p)) => Some(absolute(p.clone())?),
+        (true, None) => Some(run_dir.with_extension("candump")),
+    };
+    let watcher = CanWatcher::start(bus, &candump_iface(&cfg.run.bus), candump_path.as_deref())
+        .with_context(|| match &candump_path {
+            Some(p) => format!("starting the CAN log {}", p.display()),
+            None => "starting the CAN watcher".to_string(),
+        })?;
+
+    // The logger first, so that it sees the nodes' first samples.
+    let rrd_path = match &opts.rrd {
+        Some(p) => absolute(p.clone())?,
+        None => run_dir.with_extension("rrd"),
+    };
+    let mut logger = if cfg.run.logger && !opts.no_logger {
+        spawn_logger(
+            &exe,
+            &config_path,
+            &prefix,
+            &rrd_path,
+            opts.connect.as_deref(),
+        )
+    } else {
+        if opts.rrd.is_some() || opts.connect.is_some() {
+            eprintln!("valhil run: warning: [run] logger = false, --rrd and --connect are ignored");
+        }
+        None
+    };
+
+    // Two controllers on one bus would drive each other's ESCs. Another valhil run is kept
+    // off by the bus lock above; a controller that is not valhil (a flight controller on a
+    // real can0) takes no lock, so also listen briefly before this run's nodes send anything
+    // (ESCs are commanded at hundreds of Hz), and refuse if someone is commanding.
+    let listen_until = Instant::now() + FOREIGN_CONTROLLER_LISTEN;
+    while watcher.esc_commands() == 0 && Instant::now() < listen_until {
+        std::thread::sleep(FOREIGN_CONTROLLER_POLL);
+    }
+    if watcher.esc_commands() > 0 {
+        if let Some(mut l) = logger.take() {
+            terminate(&l.child);
+            wait_or_kill(&mut l.child, STOP_GRACE);
+        }
+        return Err(anyhow::anyhow!(
+            "another controller is already commanding ESCs on the bus `{}` ({} ESC commands seen before this run started): give this run its own bus (--bus shm:<name>, or [run] bus)",
+            cfg.run.bus,
+            watcher.esc_commands()
+        )
+        .context(StartRefused));
+    }
+
+    // Start the nodes: the plant first, for its Tic pty. A node that cannot be started stops
+    // and reaps the ones already started (and the logger) before the error is reported.
+    let mut spawner = Spawner {
+        exe: exe.clone(),
+        config: config_path.clone(),
+        prefix: prefix.clone(),
+        secret: crate::supervision::new_secret(),
+        control_incarnations: 0,
+    };
+    let want_pty = cfg.run.tic.ports.iter().any(|p| p == "emulated");
+    let mut procs: Vec<NodeProc> = Vec::new();
+    let mut tic_pty: Option<String> = None;
+    let mut names = vec![NodeName::Sensors, NodeName::Control, NodeName::Actuators];
+    if cfg.run.simulated_plant {
+        names.insert(0, NodeName::Plant);
+    }
+    let launched = launch(&mut procs, &names, |n| match n {
+        NodeName::Plant => {
+            let (child, pty) = spawner.spawn_plant(want_pty)?;
+            tic_pty = pty;
+            Ok(child)
+        }
+        NodeName::Actuators => spawner.spawn(n, tic_pty.as_deref()),
+        _ => spawner.spawn(n, None),
+    });
+    if let Err(e) = launched {
+        if let Some(mut l) = logger.take() {
+            terminate(&l.child);
+            wait_or_kill(&mut l.child, LOGGER_FINISH_GRACE);
+        }
+        return Err(e
+            .context(NodeFailedAtStart)
+            .context(format!("starting run `{prefix}`")));
+    }
+
+    let t0 = Instant::now();
+    let limit_s = opts
+        .duration_s
+        .unwrap_or(cfg.mission.max_duration_s() + 10.0);
+    let alt = cfg.mission.altitude_m;
+    let mut metrics = TrackingMetrics::default();
+    let mut last_sp: Option<SetpointSample> = None;
+    let mut last_sat = SaturationFlags::default();
+    let mut reached = false;
+    let mut crashed = false;
+    let mut failsafes = 0u32;
+    let mut failures = 0u32;
+    let mut restarts = 0u32;
+    let mut latencies: Vec<u64> = Vec::new();
+    let mut health: BTreeMap<String, LoopSummary> = BTreeMap::new();
+    let mut last_truth: Option<PlantTruth> = None;
+    let mut max_z = 0.0f64;
+    let mut fatal: Option<String> = None;
+    let mut start_failure: Option<String> = None;
+    let mut stalls = 0u32;
+    let mut foreign = 0u64;
+    // The recording of a logger that died during the run: partial, not absent.
+    let mut logger_gone: Option<PathBuf> = None;
+    let live = opts.live && std::io::stderr().is_terminal();
+    let mut last_status = Instant::now();
+    loop {
+        let _ = cmd_sub.drain(|c| {
+            last_sat = SaturationFlags {
+                motor: c.motor_saturated.iter().any(|&m| m != 0),
+                arm: c.arm_saturated.iter().any(|&a| a != 0),
+                torque: c.torque_saturated.iter().any(|&t| t != 0),
+            };
+            if c.state_timestamp_ns > 0 && latencies.len() < 1_000_000 {
+                latencies.push(c.timestamp_ns.saturating_sub(c.state_timestamp_ns));
+            }
+        });
+        let _ = sp_sub.drain(|s| {
+            reached |= s.reached_altitude != 0;
+            last_sp = Some(*s);
+        });
+        let _ = truth_sub.drain(|t| {
+            crashed |= t.crashed != 0;
+            max_z = max_z.max(t.position_m[2]);
+            if let Some(sp) = &last_sp
+                && matches!(sp.mission_phase(), Some(Phase::Path | Phase::Hold))
+            {
+                metrics.add(
+                    &Vector3::from(t.position_m),
+                    &Vector3::from(sp.position_m),
+                    alt,
+                    last_sat,
+                );
+            }
+            last_truth = Some(*t);
+        });
+        let _ = fb_sub.drain(|f| {
+            failsafes = failsafes.max(f.failsafe_count);
+            foreign = foreign.max(f.foreign_commands);
+        });
+        let _ = ev_sub.drain(|_| {});
+        let now = Instant::now();
+        collect_health(&mut health_subs, &mut health, |n, ticks| {
+            for p in procs
+                .iter_mut()
+                .filter(|p| p.name == n && p.restart_at.is_none())
+            {
+                // Ticks from the previous incarnation (a sample still queued) do not count:
+                // a new incarnation restarts its count, so any change is progress.
+                if p.ticks != Some(ticks) {
+                    p.ticks = Some(ticks);
+                    p.progress_at = now;
+                }
+            }
+        });
+        // Supervise. A dead logger is reported, not fatal: the run does not need it.
+        if let Some(l) = &mut logger
+            && let Ok(Some(status)) = l.child.try_wait()
+        {
+            eprintln!("valhil run: warning: valhil-logger exited ({status}); recording stopped");
+            logger_gone = Some(l.rrd.clone());
+            logger = None;
+        }
+        for i in 0..procs.len() {
+            let p = &mut procs[i];
+            if let Some(at) = p.restart_at {
+                if Instant::now() >= at && !stop.load(Ordering::SeqCst) {
+                    p.restart_at = None;
+                    let name = p.name;
+                    match restart_node(&mut spawner, &mut procs, i, want_pty, &mut tic_pty) {
+                        Ok(companion) => {
+                            restarts += 1 + companion;
+                            let p = &procs[i];
+                            eprintln!(
+                                "valhil run: restarted the {} node ({} of {}){}",
+                                name.name(),
+                                p.restarts,
+                                cfg.run.max_restarts,
+                                if companion > 0 {
+                                    ", and the actuators node with its new Tic pty"
+                                } else {
+                                    ""
+                                }
+                            );
+                        }
+                        Err(e) => fatal = Some(format!("{e:#}")),
+                    }
+                }
+                continue;
+            }
+            let name = p.name.name();
+            let restartable = cfg.run.restart == RestartPolicy::OnFailure
+                && p.restarts < cfg.run.max_restarts
+                && !stop.load(Ordering::SeqCst);
+            if let Ok(Some(status)) = p.child.try_wait() {
+                failures += 1;
+                eprintln!("valhil run: the {name} node exited ({status})");
+                // A first start that ends in an error before the loop ever reported (a Tic
+                // port that does not open, say) would fail the same way again: the run does
+                // not start. A node killed by a signal is an ordinary failure.
+                if p.ticks.is_none()
+                    && p.first_start
+                    && status.code().is_some()
+                    && !stop.load(Ordering::SeqCst)
+                {
+                    start_failure = Some(format!(
+                        "the {name} node failed at start ({status}; its error is above)"
+                    ));
+                } else if restartable {
+                    p.restart_at =
+                        Some(Instant::now() + Duration::from_secs_f64(cfg.run.restart_delay_s));
+                } else {
+                    fatal = Some(format!("the {name} node exited ({status})"));
+                }
+                continue;
+            }
+            // Liveness: the process is there, but does its loop tick?
+            let now = Instant::now();
+            if p.ticks.is_none() && p.first_start {
+                if now.duration_since(p.started_at) > NODE_START_TIMEOUT {
+                    start_failure = Some(format!(
+                        "the {name} node did not start its loop within {NODE_START_TIMEOUT:?}"
+                    ));
+                }
+                continue;
+            }
+            let silent = now.duration_since(if p.ticks.is_some() {
+                p.progress_at
+            } else {
+                p.started_at
+            });
+            let limit = if p.ticks.is_some() {
+                NODE_LIVENESS_TIMEOUT
+            } else {
+                NODE_START_TIMEOUT
+            };
+            if !p.stalled && silent > limit {
+                p.stalled = true;
+                stalls += 1;
+                let pid = p.child.id();
+                report(
+                    EventLevel::Error,
+                    event_code::NODE_STALLED,
+                    &format!(
+                        "the {name} node (pid {pid}) stopped ticking: no loop progress for {:.1} s",
+                        silent.as_secs_f64()
+                    ),
+                );
+                if restartable {
+                    failures += 1;
+                    let _ = p.child.kill();
+                    let _ = p.child.wait();
+                    report(
+                        EventLevel::Warn,
+                        event_code::NODE_STALLED,
+                        &format!("killed the stalled {name} node (pid {pid}) to restart it"),
+                    );
+                    p.restart_at =
+                        Some(Instant::now() + Duration::from_secs_f64(cfg.run.restart_delay_s));
+                } else if cfg.run.restart == RestartPolicy::OnFailure {
+                    fatal = Some(format!(
+                        "the {name} node stopped ticking and has no restart left"
+                    ));
+                }
+            } else if p.stalled && silent <= limit {
+                p.stalled = false;
+                report(
+                    EventLevel::Info,
+                    event_code::NODE_STALLED,
+                    &format!("the {name} node (pid {}) ticks again", p.child.id()),
+                );
+            }
+        }
+        let elapsed = t0.elapsed().as_secs_f64();
+        let done = last_sp.as_ref().and_then(SetpointSample::mission_phase) == Some(Phase::Done);
+        if live && last_status.elapsed() >= LIVE_STATUS_PERIOD {
+            last_status = Instant::now();
+            let z = last_truth.map_or(0.0, |t| t.position_m[2]);
+            let ctl = health.get("control").map_or(0.0, |h| h.rate_hz);
+            let misses: u64 = health.values().map(|h| h.misses).sum();
+            eprint!(
+                "\r{:6.1} s  z {:5.2} m  rms xy {:5.2} m  control {:6.1} Hz  misses {:4}  failsafes {}   ",
+                elapsed,
+                z,
+                if metrics.samples() > 0 {
+                    metrics.rms_xy_m()
+                } else {
+                    0.0
+                },
+                ctl,
+                misses,
+                failsafes
+            );
+            let _ = std::io::stderr().flush();
+        }
+        if crashed && cfg.run.stop_on_crash {
+            eprintln!("valhil run: the plant crashed, ending the run (run.stop_on_crash = true)");
+            break;
+        }
+        if stop.load(Ordering::SeqCst)
+            || done
+            || fatal.is_some()
+            || start_failure.is_some()
+            || elapsed >= limit_s
+        {
+            break;
+        }
+        std::thread::sleep(SUPERVISE_PERIOD);
+    }
+    if live {
+        eprintln!();
+    }
+    let duration_s = t0.elapsed().as_secs_f64();
+    // Stop every node and collect their last health.
+    stop_all(&mut procs);
+    // The logger last: it drains what the nodes sent last, finishes the file and reports.
+    let mut rrd = None;
+    let mut report: Option<LoggerReport> = None;
+    let mut rrd_status = None;
+    if let Some(mut l) = logger.take() {
+        terminate(&l.child);
+        wait_or_kill(&mut l.child, LOGGER_FINISH_GRACE);
+        let mut lines = Vec::new();
+        while let Ok(line) = l.lines.try_recv() {
+            lines.push(line);
+        }
+        match LoggerReport::from_stdout_lines(lines) {
+            Ok(r) => report = r,
+            Err(e) => eprintln!(
+                "valhil run: warning: {e}; the counts of the recording {} are unknown",
+                l.rrd.display()
+            ),
+        }
+        rrd_status = Some(match &report {
+            Some(r) if r.wrote_everything() => RrdStatus::Complete,
+            _ => RrdStatus::Partial,
+        });
+        rrd = Some(l.rrd);
+    } else if let Some(p) = logger_gone {
+        rrd_status = Some(RrdStatus::Partial);
+        rrd = Some(p);
+    }
+    if let Some(p) = &rrd
+        && !p.exists()
+    {
+        rrd_status = Some(RrdStatus::Missing);
+    }
+    collect_health(&mut health_subs, &mut health, |_, _| {});
+    let _ = fb_sub.drain(|f| {
+        failsafes = failsafes.max(f.failsafe_count);
+        foreign = foreign.max(f.foreign_commands);
+    });
+    let can = watcher.stop();
+    if let Some(e) = &can.first_error {
+        eprintln!(
+            "valhil run: warning: CAN watcher: {e} ({} lines not written)",
+            can.log_errors
+        );
+    }
+    let lost =
+        truth_sub.stats().lost + sp_sub.stats().lost + cmd_sub.stats().lost + fb_sub.stats().lost;
+    latencies.sort_unstable();
+    let median_us = latencies
+        .get(latencies.len() / 2)
+        .map_or(0.0, |&l| l as f64 / 1000.0);
+    if let Some(f) = fatal {
+        eprintln!("valhil run: {f}");
+    }
+    if let Some(f) = start_failure {
+        return Err(anyhow::anyhow!("{f}; every node of the run was stopped")
+            .context(NodeFailedAtStart)
+            .context(format!("starting run `{prefix}`")));
+    }
+    let tracks = judge(
+        &cfg.criteria,
+        reached,
+        crashed,
+        metrics.rms_xy_m(),
+        metrics.max_xy_m(),
+        metrics.max_alt_dev_m(),
+    );
+    Ok(RunSummary {
+        airframe: cfg.run.airframe,
+        mass_kg: run_mass_kg(&cfg),
+        payload_kg: cfg.run.payload_kg,
+        bus: cfg.run.bus.clone(),
+        prefix,
+        duration_s,
+        reached_altitude: reached,
+        max_altitude_m: max_z,
+        final_altitude_m: last_truth.map_or(0.0, |t| t.position_m[2]),
+        rms_xy_m: metrics.rms_xy_m(),
+        max_xy_m: metrics.max_xy_m(),
+        max_alt_dev_m: metrics.max_alt_dev_m(),
+        tracks,
+        crashed,
+        failsafes,
+        node_failures: failures,
+        restarts,
+        node_stalls: stalls,
+        foreign_commands: foreign,
+        loops: health,
+        can_bus_load_pct: if duration_s > 0.0 {
+            100.0 * can.bits as f64 / duration_s / 1e6
+        } else {
+            0.0
+        },
+        can_frames: can.frames,
+        can_overruns: can.overruns,
+        candump: can.log.clone(),
+        candump_lines: can.logged,
+        candump_lost_lines: can.log_errors,
+        lost_samples: lost,
+        state_to_command_median_us: median_us,
+        run_dir,
+        rrd,
+        rrd_status,
+        logger_samples: report.as_ref().map(|r| r.samples),
+        logger_lost_samples: report.as_ref().map(|r| r.lost),
+        logger_unwritten_samples: report.as_ref().map(|r| r.unwritten),
+        logger_throughput_samples_per_busy_s: report
+            .as_ref()
+            .map(|r| r.throughput_samples_per_busy_s),
+        logger_busy_pct: report.as_ref().and_then(LoggerReport::busy_pct),
+        criteria: cfg.criteria,
+    })
+}
