@@ -16,7 +16,14 @@ use std::path::PathBuf;
 use serde::{Deserialize, Deserializer, Serialize};
 use valhil_plant::params::Airframe;
 
-use crate::ipc::samples::LoopHealth;
+use nalgebra::Vector3;
+use valhil_controllers::mission::Phase;
+
+use crate::config::Criteria;
+use crate::ipc::samples::{
+    ActuatorCommand, ActuatorFeedback, LoopHealth, PlantTruth, SetpointSample,
+};
+use crate::metrics::{SaturationFlags, TrackingMetrics, judge};
 
 /// A document of another process that could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -194,7 +201,7 @@ pub struct RunSummary {
     /// Share of the run the logger was busy (%).
     pub logger_busy_pct: Option<f64>,
     /// Criteria used.
-    pub criteria: crate::config::Criteria,
+    pub criteria: Criteria,
 }
 
 /// What a run's `.rrd` file holds.
@@ -317,6 +324,151 @@ impl RunSummary {
             );
         }
         s
+    }
+}
+
+/// What the supervisor gathers from the run's streams for its summary, fed sample by sample
+/// (so that it works without processes: a test feeds it by hand): the tracking over the path
+/// and the hold against the setpoint of the moment, the altitude, a crash, failsafes, refused
+/// foreign commands and the state-to-command latency.
+#[derive(Debug, Clone)]
+pub struct FlightTally {
+    altitude_m: f64,
+    metrics: TrackingMetrics,
+    last_setpoint: Option<SetpointSample>,
+    last_saturation: SaturationFlags,
+    last_truth: Option<PlantTruth>,
+    reached: bool,
+    crashed: bool,
+    max_altitude_m: f64,
+    failsafes: u32,
+    foreign_commands: u64,
+    latencies_ns: Vec<u64>,
+}
+
+impl FlightTally {
+    /// Latencies kept at most (the median is of the first this many commands).
+    pub const MAX_LATENCIES: usize = 1_000_000;
+
+    /// An empty tally for a mission flown at `altitude_m`.
+    pub fn new(altitude_m: f64) -> Self {
+        Self {
+            altitude_m,
+            metrics: TrackingMetrics::default(),
+            last_setpoint: None,
+            last_saturation: SaturationFlags::default(),
+            last_truth: None,
+            reached: false,
+            crashed: false,
+            max_altitude_m: 0.0,
+            failsafes: 0,
+            foreign_commands: 0,
+            latencies_ns: Vec::new(),
+        }
+    }
+
+    /// A command of the control node: its saturation, and its latency from the state it was
+    /// computed from.
+    pub fn command(&mut self, c: &ActuatorCommand) {
+        self.last_saturation = SaturationFlags {
+            motor: c.motor_saturated.iter().any(|&m| m != 0),
+            arm: c.arm_saturated.iter().any(|&a| a != 0),
+            torque: c.torque_saturated.iter().any(|&t| t != 0),
+        };
+        if c.state_timestamp_ns > 0 && self.latencies_ns.len() < Self::MAX_LATENCIES {
+            self.latencies_ns
+                .push(c.timestamp_ns.saturating_sub(c.state_timestamp_ns));
+        }
+    }
+
+    /// A setpoint: the mission's reference and phase from now on.
+    pub fn setpoint(&mut self, s: &SetpointSample) {
+        self.reached |= s.reached_altitude != 0;
+        self.last_setpoint = Some(*s);
+    }
+
+    /// The plant's true state, tracked against the last setpoint during the path and the hold.
+    pub fn truth(&mut self, t: &PlantTruth) {
+        self.crashed |= t.crashed != 0;
+        self.max_altitude_m = self.max_altitude_m.max(t.position_m[2]);
+        if let Some(sp) = &self.last_setpoint
+            && matches!(sp.mission_phase(), Some(Phase::Path | Phase::Hold))
+        {
+            self.metrics.add(
+                &Vector3::from(t.position_m),
+                &Vector3::from(sp.position_m),
+                self.altitude_m,
+                self.last_saturation,
+            );
+        }
+        self.last_truth = Some(*t);
+    }
+
+    /// The actuators' feedback: their failsafe and foreign-command counts (running totals).
+    pub fn feedback(&mut self, f: &ActuatorFeedback) {
+        self.failsafes = self.failsafes.max(f.failsafe_count);
+        self.foreign_commands = self.foreign_commands.max(f.foreign_commands);
+    }
+
+    /// The plant has crashed.
+    pub fn crashed(&self) -> bool {
+        self.crashed
+    }
+
+    /// Failsafes the actuators entered so far.
+    pub fn failsafes(&self) -> u32 {
+        self.failsafes
+    }
+
+    /// The mission's last setpoint says it is done.
+    pub fn mission_done(&self) -> bool {
+        self.last_setpoint
+            .as_ref()
+            .and_then(SetpointSample::mission_phase)
+            == Some(Phase::Done)
+    }
+
+    /// The plant's altitude now (m), 0 before its first sample.
+    pub fn altitude_now_m(&self) -> f64 {
+        self.last_truth.map_or(0.0, |t| t.position_m[2])
+    }
+
+    /// RMS horizontal error so far (m), 0 before the path.
+    pub fn rms_xy_so_far_m(&self) -> f64 {
+        if self.metrics.samples() > 0 {
+            self.metrics.rms_xy_m()
+        } else {
+            0.0
+        }
+    }
+
+    /// Median state-to-command latency (µs), 0 without a command.
+    pub fn state_to_command_median_us(&self) -> f64 {
+        let mut l = self.latencies_ns.clone();
+        l.sort_unstable();
+        l.get(l.len() / 2).map_or(0.0, |&n| n as f64 / 1000.0)
+    }
+
+    /// Fills the flight's fields of `summary` (the tracking, judged by `criteria`, the
+    /// altitudes, crash, failsafes, foreign commands, latency); the others stay as they are.
+    pub fn fill(&self, summary: &mut RunSummary, criteria: &Criteria) {
+        let (rms, max, alt_dev) = (
+            self.metrics.rms_xy_m(),
+            self.metrics.max_xy_m(),
+            self.metrics.max_alt_dev_m(),
+        );
+        summary.reached_altitude = self.reached;
+        summary.max_altitude_m = self.max_altitude_m;
+        summary.final_altitude_m = self.altitude_now_m();
+        summary.rms_xy_m = rms;
+        summary.max_xy_m = max;
+        summary.max_alt_dev_m = alt_dev;
+        summary.tracks = judge(criteria, self.reached, self.crashed, rms, max, alt_dev);
+        summary.crashed = self.crashed;
+        summary.failsafes = self.failsafes;
+        summary.foreign_commands = self.foreign_commands;
+        summary.state_to_command_median_us = self.state_to_command_median_us();
+        summary.criteria = *criteria;
     }
 }
 
@@ -491,7 +643,7 @@ mod tests {
             logger_unwritten_samples: Some(0),
             logger_throughput_samples_per_busy_s: Some(1.5e5),
             logger_busy_pct: Some(3.1),
-            criteria: crate::config::Criteria::default(),
+            criteria: Criteria::default(),
         }
     }
 
@@ -673,5 +825,66 @@ mod tests {
         v.as_object_mut().unwrap().remove("duration_s");
         let e = RunSummary::from_json(&v.to_string()).unwrap_err();
         assert!(e.to_string().contains("missing field `duration_s`"), "{e}");
+    }
+
+    /// The tally tracks only over the path and the hold, keeps the highest failsafe count,
+    /// takes the median latency and judges by the criteria it is given.
+    #[test]
+    fn the_flight_tally_fills_the_summary() {
+        let mut t = FlightTally::new(2.0);
+        let mut sp = SetpointSample {
+            position_m: [0.0, 0.0, 2.0],
+            phase: SetpointSample::phase_code(Phase::TakeOff),
+            ..SetpointSample::default()
+        };
+        t.setpoint(&sp);
+        // Off by 5 m during the take-off: not tracked.
+        t.truth(&PlantTruth {
+            position_m: [5.0, 0.0, 1.0],
+            ..PlantTruth::default()
+        });
+        sp.phase = SetpointSample::phase_code(Phase::Path);
+        sp.reached_altitude = 1;
+        t.setpoint(&sp);
+        t.truth(&PlantTruth {
+            position_m: [0.03, 0.04, 2.1],
+            ..PlantTruth::default()
+        });
+        for (ts, state) in [(1_000, 800), (2_000, 1_500), (3_000, 0), (4_000, 3_900)] {
+            t.command(&ActuatorCommand {
+                timestamp_ns: ts,
+                state_timestamp_ns: state,
+                ..ActuatorCommand::default()
+            });
+        }
+        for n in [1, 3, 2] {
+            t.feedback(&ActuatorFeedback {
+                failsafe_count: n,
+                ..ActuatorFeedback::default()
+            });
+        }
+        assert!(!t.mission_done());
+        sp.phase = SetpointSample::phase_code(Phase::Done);
+        t.setpoint(&sp);
+        assert!(t.mission_done());
+
+        let mut s = summary();
+        t.fill(&mut s, &Criteria::default());
+        assert!(s.reached_altitude);
+        assert!((s.rms_xy_m - 0.05).abs() < 1e-9, "{}", s.rms_xy_m);
+        assert!((s.max_alt_dev_m - 0.1).abs() < 1e-9, "{}", s.max_alt_dev_m);
+        assert_eq!(s.max_altitude_m, 2.1);
+        assert_eq!(s.final_altitude_m, 2.1);
+        assert_eq!(s.failsafes, 3);
+        // Latencies 100, 200 and 500 ns (the command without a state stamp is skipped).
+        assert_eq!(s.state_to_command_median_us, 0.2);
+        assert!(s.tracks, "5 cm RMS is within the default 0.5 m");
+        let strict = Criteria {
+            max_rms_xy_m: 0.01,
+            ..Criteria::default()
+        };
+        t.fill(&mut s, &strict);
+        assert!(!s.tracks);
+        assert_eq!(s.criteria, strict);
     }
 }

@@ -10,14 +10,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
-use nalgebra::Vector3;
-use valhil_controllers::mission::Phase;
 use valhil_drivers::can::{BusOptions, open_bus};
 
 use super::canlog::{CanWatcher, candump_iface};
 use super::process::{
     NodeProc, Spawner, launch, restart_node, spawn_logger, stop_all, wait_or_kill,
 };
+use super::summary::FlightTally;
 use super::{
     FOREIGN_CONTROLLER_LISTEN, FOREIGN_CONTROLLER_POLL, LIVE_STATUS_PERIOD, LOGGER_FINISH_GRACE,
     LoggerReport, LoopSummary, NODE_LIVENESS_TIMEOUT, NODE_START_TIMEOUT, NodeFailedAtStart,
@@ -30,7 +29,6 @@ use crate::ipc::samples::{
     SetpointSample, event_code,
 };
 use crate::ipc::services::{ServiceSet, Stream};
-use crate::metrics::{SaturationFlags, TrackingMetrics, judge};
 use crate::nodes::{NodeName, run_mass_kg};
 
 /// Reads the run's configuration and applies the overrides.
@@ -270,61 +268,22 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let limit_s = opts
         .duration_s
         .unwrap_or(cfg.mission.max_duration_s() + 10.0);
-    let alt = cfg.mission.altitude_m;
-    let mut metrics = TrackingMetrics::default();
-    let mut last_sp: Option<SetpointSample> = None;
-    let mut last_sat = SaturationFlags::default();
-    let mut reached = false;
-    let mut crashed = false;
-    let mut failsafes = 0u32;
+    let mut flight = FlightTally::new(cfg.mission.altitude_m);
     let mut failures = 0u32;
     let mut restarts = 0u32;
-    let mut latencies: Vec<u64> = Vec::new();
     let mut health: BTreeMap<String, LoopSummary> = BTreeMap::new();
-    let mut last_truth: Option<PlantTruth> = None;
-    let mut max_z = 0.0f64;
     let mut fatal: Option<String> = None;
     let mut start_failure: Option<String> = None;
     let mut stalls = 0u32;
-    let mut foreign = 0u64;
     // The recording of a logger that died during the run: partial, not absent.
     let mut logger_gone: Option<PathBuf> = None;
     let live = opts.live && std::io::stderr().is_terminal();
     let mut last_status = Instant::now();
     loop {
-        let _ = cmd_sub.drain(|c| {
-            last_sat = SaturationFlags {
-                motor: c.motor_saturated.iter().any(|&m| m != 0),
-                arm: c.arm_saturated.iter().any(|&a| a != 0),
-                torque: c.torque_saturated.iter().any(|&t| t != 0),
-            };
-            if c.state_timestamp_ns > 0 && latencies.len() < 1_000_000 {
-                latencies.push(c.timestamp_ns.saturating_sub(c.state_timestamp_ns));
-            }
-        });
-        let _ = sp_sub.drain(|s| {
-            reached |= s.reached_altitude != 0;
-            last_sp = Some(*s);
-        });
-        let _ = truth_sub.drain(|t| {
-            crashed |= t.crashed != 0;
-            max_z = max_z.max(t.position_m[2]);
-            if let Some(sp) = &last_sp
-                && matches!(sp.mission_phase(), Some(Phase::Path | Phase::Hold))
-            {
-                metrics.add(
-                    &Vector3::from(t.position_m),
-                    &Vector3::from(sp.position_m),
-                    alt,
-                    last_sat,
-                );
-            }
-            last_truth = Some(*t);
-        });
-        let _ = fb_sub.drain(|f| {
-            failsafes = failsafes.max(f.failsafe_count);
-            foreign = foreign.max(f.foreign_commands);
-        });
+        let _ = cmd_sub.drain(|c| flight.command(c));
+        let _ = sp_sub.drain(|s| flight.setpoint(s));
+        let _ = truth_sub.drain(|t| flight.truth(t));
+        let _ = fb_sub.drain(|f| flight.feedback(f));
         let _ = ev_sub.drain(|_| {});
         let now = Instant::now();
         collect_health(&mut health_subs, &mut health, |n, ticks| {
@@ -459,28 +418,24 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             }
         }
         let elapsed = t0.elapsed().as_secs_f64();
-        let done = last_sp.as_ref().and_then(SetpointSample::mission_phase) == Some(Phase::Done);
+        let done = flight.mission_done();
         if live && last_status.elapsed() >= LIVE_STATUS_PERIOD {
             last_status = Instant::now();
-            let z = last_truth.map_or(0.0, |t| t.position_m[2]);
+            let z = flight.altitude_now_m();
             let ctl = health.get("control").map_or(0.0, |h| h.rate_hz);
             let misses: u64 = health.values().map(|h| h.misses).sum();
             eprint!(
                 "\r{:6.1} s  z {:5.2} m  rms xy {:5.2} m  control {:6.1} Hz  misses {:4}  failsafes {}   ",
                 elapsed,
                 z,
-                if metrics.samples() > 0 {
-                    metrics.rms_xy_m()
-                } else {
-                    0.0
-                },
+                flight.rms_xy_so_far_m(),
                 ctl,
                 misses,
-                failsafes
+                flight.failsafes()
             );
             let _ = std::io::stderr().flush();
         }
-        if crashed && cfg.run.stop_on_crash {
+        if flight.crashed() && cfg.run.stop_on_crash {
             eprintln!("valhil run: the plant crashed, ending the run (run.stop_on_crash = true)");
             break;
         }
@@ -533,10 +488,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         rrd_status = Some(RrdStatus::Missing);
     }
     collect_health(&mut health_subs, &mut health, |_, _| {});
-    let _ = fb_sub.drain(|f| {
-        failsafes = failsafes.max(f.failsafe_count);
-        foreign = foreign.max(f.foreign_commands);
-    });
+    let _ = fb_sub.drain(|f| flight.feedback(f));
     let can = watcher.stop();
     if let Some(e) = &can.first_error {
         eprintln!(
@@ -546,10 +498,6 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     }
     let lost =
         truth_sub.stats().lost + sp_sub.stats().lost + cmd_sub.stats().lost + fb_sub.stats().lost;
-    latencies.sort_unstable();
-    let median_us = latencies
-        .get(latencies.len() / 2)
-        .map_or(0.0, |&l| l as f64 / 1000.0);
     if let Some(f) = fatal {
         eprintln!("valhil run: {f}");
     }
@@ -558,34 +506,27 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             .context(NodeFailedAtStart)
             .context(format!("starting run `{prefix}`")));
     }
-    let tracks = judge(
-        &cfg.criteria,
-        reached,
-        crashed,
-        metrics.rms_xy_m(),
-        metrics.max_xy_m(),
-        metrics.max_alt_dev_m(),
-    );
-    Ok(RunSummary {
+    let mut summary = RunSummary {
         airframe: cfg.run.airframe,
         mass_kg: run_mass_kg(&cfg),
         payload_kg: cfg.run.payload_kg,
         bus: cfg.run.bus.clone(),
         prefix,
         duration_s,
-        reached_altitude: reached,
-        max_altitude_m: max_z,
-        final_altitude_m: last_truth.map_or(0.0, |t| t.position_m[2]),
-        rms_xy_m: metrics.rms_xy_m(),
-        max_xy_m: metrics.max_xy_m(),
-        max_alt_dev_m: metrics.max_alt_dev_m(),
-        tracks,
-        crashed,
-        failsafes,
+        // The flight's fields: FlightTally::fill below.
+        reached_altitude: false,
+        max_altitude_m: 0.0,
+        final_altitude_m: 0.0,
+        rms_xy_m: 0.0,
+        max_xy_m: 0.0,
+        max_alt_dev_m: 0.0,
+        tracks: false,
+        crashed: false,
+        failsafes: 0,
         node_failures: failures,
         restarts,
         node_stalls: stalls,
-        foreign_commands: foreign,
+        foreign_commands: 0,
         loops: health,
         can_bus_load_pct: if duration_s > 0.0 {
             100.0 * can.bits as f64 / duration_s / 1e6
@@ -598,7 +539,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         candump_lines: can.logged,
         candump_lost_lines: can.log_errors,
         lost_samples: lost,
-        state_to_command_median_us: median_us,
+        state_to_command_median_us: 0.0,
         run_dir,
         rrd,
         rrd_status,
@@ -610,5 +551,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             .map(|r| r.throughput_samples_per_busy_s),
         logger_busy_pct: report.as_ref().and_then(LoggerReport::busy_pct),
         criteria: cfg.criteria,
-    })
+    };
+    flight.fill(&mut summary, &cfg.criteria);
+    Ok(summary)
 }
