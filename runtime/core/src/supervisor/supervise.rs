@@ -422,7 +422,9 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         if live && last_status.elapsed() >= LIVE_STATUS_PERIOD {
             last_status = Instant::now();
             let z = flight.altitude_now_m();
-            let ctl = health.get("control").map_or(0.0, |h| h.rate_hz);
+            let ctl = health
+                .get(NodeName::Control.name())
+                .map_or(0.0, |h| h.rate_hz);
             let misses: u64 = health.values().map(|h| h.misses).sum();
             eprint!(
                 "\r{:6.1} s  z {:5.2} m  rms xy {:5.2} m  control {:6.1} Hz  misses {:4}  failsafes {}   ",
