@@ -131,7 +131,11 @@ pub fn node(a: NodeArgs) -> Result<()> {
 
 /// `valhil arm` (`arm` true) and `valhil disarm`: waits up to 5 s for the actuators to confirm.
 pub fn operator(prefix: &str, arm: bool) -> Result<()> {
-    valhil_core::supervisor::operator(prefix, arm, std::time::Duration::from_secs(5))
+    valhil_core::supervisor::operator(
+        prefix,
+        arm,
+        valhil_core::supervisor::OPERATOR_CONFIRM_TIMEOUT,
+    )
 }
 
 /// `valhil clean`: removes the shared memory of dead nodes and reports what it removed.
