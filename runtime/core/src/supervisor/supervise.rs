@@ -29,7 +29,7 @@ use crate::ipc::samples::{
     PlantTruth, SetpointSample,
 };
 use crate::ipc::services::{ServiceSet, Stream};
-use crate::nodes::{NodeName, run_mass_kg};
+use crate::nodes::{NODES, NodeName, run_mass_kg};
 
 /// Reads the run's configuration and applies the overrides.
 pub fn resolve_config(opts: &RunOptions) -> Result<Config> {
@@ -159,20 +159,9 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         eprintln!("valhil run: {text}");
         let _ = ev_pub.publish_stamped(Event::new(level, code, NodeId::Supervisor, text));
     };
-    let nodes = [
-        NodeName::Plant,
-        NodeName::Sensors,
-        NodeName::Control,
-        NodeName::Actuators,
-    ];
     let mut health_subs = Vec::new();
-    for n in nodes {
-        let id = match n {
-            NodeName::Plant => NodeId::Plant,
-            NodeName::Sensors => NodeId::Sensors,
-            NodeName::Control => NodeId::Control,
-            NodeName::Actuators => NodeId::Actuators,
-        };
+    for spec in &NODES {
+        let (n, id) = (spec.name, spec.id);
         health_subs.push((n, services.subscriber::<LoopHealth>(Stream::Health(id))?));
     }
     let bus = open_bus(&cfg.run.bus, &BusOptions::default())
@@ -241,10 +230,13 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let want_pty = cfg.run.tic.ports.iter().any(|p| p == "emulated");
     let mut procs: Vec<NodeProc> = Vec::new();
     let mut tic_pty: Option<String> = None;
-    let mut names = vec![NodeName::Sensors, NodeName::Control, NodeName::Actuators];
-    if cfg.run.simulated_plant {
-        names.insert(0, NodeName::Plant);
-    }
+    // The table's order is the data path's: the plant (when simulated) first, so that its pty
+    // exists when the actuators start.
+    let names: Vec<NodeName> = NODES
+        .iter()
+        .filter(|spec| cfg.run.simulated_plant || !spec.simulated_only)
+        .map(|spec| spec.name)
+        .collect();
     let launched = launch(&mut procs, &names, |n| match n {
         NodeName::Plant => {
             let (child, pty) = spawner.spawn_plant(want_pty)?;
