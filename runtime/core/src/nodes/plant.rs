@@ -1,5 +1,8 @@
 //! The plant node (bench only): the simulated airframe in real time. It plays the ESCs, the
-//! AHRS and the GNSS on the bus and the Tic boards of the arms, and publishes the truth.
+//! AHRS and the GNSS on the bus and the Tic boards of the arms, and publishes the truth. The
+//! AHRS and GNSS report the plant's measurement, not its truth: the sensor model of
+//! `plant.sensors.*` (noise per channel, delay, seed) that the in-process experiments fly
+//! with, its generator state held in the node's plant.
 
 use std::io::Write;
 
@@ -173,17 +176,8 @@ impl<B: CanBus, A: ArmBoards> Node for PlantNode<B, A> {
         let plant = &self.plant;
         self.escs.set_measured_rad_s(plant.rotor_speeds_rad_s());
         let s = plant.state();
-        let f = plant.specific_force_body_m_s2();
-        self.sensors.set_truth(
-            SensorTruth {
-                position_m: s.position_m.into(),
-                velocity_m_s: s.velocity_m_s.into(),
-                euler_rad: s.euler_rad.into(),
-                euler_rate_rad_s: s.euler_rate_rad_s.into(),
-                specific_force_body_m_s2: f.into(),
-            },
-            now,
-        );
+        let (measured, sample_ns) = measured(plant, now);
+        self.sensors.set_truth(measured, sample_ns);
         self.sensors.poll(&mut self.sensor_bus, now)?;
         let c = plant.contact();
         let u = plant.inputs();
@@ -216,6 +210,26 @@ impl<B: CanBus, A: ArmBoards> Node for PlantNode<B, A> {
         }
         Ok(truth)
     }
+}
+
+/// What the emulated AHRS and GNSS report at `now_ns`, and when it was true: the plant's
+/// sensor model (`plant.sensors.*`, the model the in-process experiments fly with: white noise
+/// per channel, a delay in whole plant steps, seeded by `plant.sensors.seed`) applied to the
+/// truth. The sample time is `now_ns` less the measurement's age on the plant's clock, so the
+/// messages' timestamps say when the reported state was true. The specific force (which the
+/// sensor model does not cover) is the current truth's.
+fn measured(plant: &Plant, now_ns: u64) -> (SensorTruth, u64) {
+    let m = plant.measurement();
+    let age_ns = ((plant.time_s() - m.time_s).max(0.0) * 1e9).round() as u64;
+    let s = &m.state;
+    let truth = SensorTruth {
+        position_m: s.position_m.into(),
+        velocity_m_s: s.velocity_m_s.into(),
+        euler_rad: s.euler_rad.into(),
+        euler_rate_rad_s: s.euler_rate_rad_s.into(),
+        specific_force_body_m_s2: plant.specific_force_body_m_s2().into(),
+    };
+    (truth, now_ns.saturating_sub(age_ns))
 }
 
 /// The plant node's streams: it publishes `truth`.
