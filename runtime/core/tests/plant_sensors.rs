@@ -52,6 +52,12 @@ struct Recording {
 /// the bus commands all four rotors to 1.1 x hover speed (a vertical climb); without, the
 /// vehicle rests on the ground.
 fn record(cfg: &Config, ticks: u64, climb: bool) -> Recording {
+    record_skipping(cfg, ticks, climb, 0)
+}
+
+/// [`record`] with every tick late by `skipped` periods (the loop skipped them; the node
+/// steps the plant once for each).
+fn record_skipping(cfg: &Config, ticks: u64, climb: bool, skipped: u64) -> Recording {
     let hub = LoopbackBus::new("plant-sensors", 1 << 16);
     let mut plant: PlantNode<LoopbackParticipant, NoArms> = PlantNode::new(
         cfg,
@@ -81,7 +87,7 @@ fn record(cfg: &Config, ticks: u64, climb: bool) -> Recording {
         ticks: Vec::new(),
         sensor_bytes: Vec::new(),
     };
-    for index in 0..ticks {
+    for index in (0..ticks).step_by(1 + skipped as usize) {
         let now = t0 + index * period_ns;
         if let Some(esc) = esc.as_mut() {
             esc.set_speeds([climb_rad_s; 4], now).unwrap();
@@ -92,7 +98,7 @@ fn record(cfg: &Config, ticks: u64, climb: bool) -> Recording {
             seq: index,
             deadline_ns: now,
             wake_ns: now,
-            skipped: 0,
+            skipped,
             period_ns,
             start_ns: t0,
         };
@@ -297,4 +303,24 @@ fn the_seed_decides_the_bus_bytes() {
     assert!(a.len() > 1000, "{} bytes", a.len());
     assert_eq!(a, with_seed(7));
     assert_ne!(a, with_seed(8));
+}
+
+/// When the loop skips ticks the node steps the plant once for each, so the delay stays 20 ms
+/// of plant time: with every tick late by one period, the fixes are still stamped 20 ms before
+/// they were sent.
+#[test]
+fn the_delay_holds_over_skipped_ticks() {
+    let cfg = config(SensorParams {
+        delay_s: 0.02,
+        ..SensorParams::default()
+    });
+    let rec = record_skipping(&cfg, 3000, true, 1);
+    let fixes: Vec<&Observation> = rec.ticks.iter().filter(|o| o.gnss).collect();
+    assert!(fixes.len() > 20, "{} fixes", fixes.len());
+    for o in &fixes[2..] {
+        assert_eq!(
+            o.estimate.gnss.unwrap().timestamp_us,
+            (o.now_ns - 20_000_000) / 1000
+        );
+    }
 }
