@@ -44,6 +44,10 @@ pub struct RunArgs {
     /// Fly unrecorded: no valhil-logger, whatever `[run] logger` says.
     #[arg(long, conflicts_with_all = ["rrd", "connect"])]
     no_logger: bool,
+    /// Journal the control node's ticks into the run folder, one control-<incarnation>.journal
+    /// per incarnation, for `valhil replay` (sets `run.journal`).
+    #[arg(long)]
+    journal: bool,
 }
 
 /// The options of `valhil node`.
@@ -80,6 +84,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         connect: a.connect,
         candump: a.candump,
         no_logger: a.no_logger,
+        journal: a.journal,
     };
     let summary = match valhil_core::supervisor::run(&opts, stop_flag()?) {
         Ok(s) => s,

@@ -12,12 +12,15 @@
 //! - [`supervisor`]: `valhil run`: process control, the supervise loop, the summary, operator
 //!   commands, the CAN log, the bus lock and the `--check` dry run.
 //! - [`supervision`]: nodes stop with their supervisor; only its control node commands.
+//! - [`journal`]: per-tick journals of the control node and their bit-for-bit replay
+//!   (`valhil replay`); the other three nodes are not journaled yet.
 //! - [`metrics`]: the tracking metrics and verdict shared with the lab.
 //! - [`stats`]: nearest-rank percentiles and series summaries, shared by the loop's health and
 //!   every benchmark.
 
 pub mod config;
 pub mod ipc;
+pub mod journal;
 pub mod metrics;
 pub mod nodes;
 pub mod rtloop;

@@ -236,6 +236,10 @@ pub struct RunConfig {
     pub logger: bool,
     /// Log the run's CAN traffic in candump format (a `.candump` file next to the run folder).
     pub candump: bool,
+    /// Journal the control node's ticks (inputs, tick times, outputs) for `valhil replay`:
+    /// one `control-<incarnation>.journal` per incarnation in the run folder. Only the control
+    /// node is journaled so far.
+    pub journal: bool,
     /// Loop rates.
     pub rates: RatesConfig,
     /// Tic boards.
@@ -270,6 +274,7 @@ impl Default for RunConfig {
             stop_on_crash: true,
             logger: true,
             candump: true,
+            journal: false,
             rates: RatesConfig::default(),
             tic: TicConfig::default(),
             esc: valhil_drivers::esc::EscDriverConfig::default(),

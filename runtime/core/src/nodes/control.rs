@@ -1,16 +1,18 @@
 //! The control node: the mission, the cascades and the mixer of the configured airframe, from
 //! the state estimate to the actuator command.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use nalgebra::Vector3;
 use valhil_controllers::cascade::{FlightController, Setpoint, StateEstimate as CtlState};
 use valhil_controllers::mission::Mission;
 
 use crate::config::{Config, controller_airframe, vehicle_constants};
 use crate::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, PhaseCode, SetpointSample, StateEstimate,
+    ActuatorCommand, ActuatorFeedback, EventCode, EventLevel, PhaseCode, SetpointSample,
+    StateEstimate,
 };
 use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream};
+use crate::journal::{ControlRecord, JournalHeader, JournalWriter};
 use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, STATE_STALE_NS, run_mass_kg};
 use crate::rtloop::Tick;
 
@@ -165,19 +167,24 @@ impl Node for ControlNode {
 
 /// The control node's streams: it reads `state` and `feedback` and publishes `command` and
 /// `setpoint`.
+/// With `run.journal`, it also journals every tick (see [`crate::journal`]).
 pub struct ControlPorts {
     state: SampleSubscriber<StateEstimate>,
     feedback: SampleSubscriber<ActuatorFeedback>,
     command: SamplePublisher<ActuatorCommand>,
     setpoint: SamplePublisher<SetpointSample>,
+    journal: Option<JournalWriter>,
+    last_input: ControlInput,
 }
 
 impl Ports<ControlNode> for ControlPorts {
     fn read(&mut self) -> ControlInput {
-        ControlInput {
+        let input = ControlInput {
             state: self.state.latest().ok().flatten(),
             feedback: self.feedback.latest().ok().flatten(),
-        }
+        };
+        self.last_input = input;
+        input
     }
 
     fn write(&mut self, output: &Option<ControlOutput>) {
@@ -186,6 +193,61 @@ impl Ports<ControlNode> for ControlPorts {
             let _ = self.setpoint.publish_stamped(o.setpoint);
         }
     }
+
+    fn after_tick(&mut self, tick: &Tick, output: &Option<ControlOutput>) {
+        if let Some(j) = &self.journal {
+            j.push(ControlRecord {
+                tick: *tick,
+                input: self.last_input,
+                output: *output,
+            });
+        }
+    }
+
+    fn close(&mut self, events: &mut dyn EventSink) {
+        let Some(j) = self.journal.take() else {
+            return;
+        };
+        match j.close() {
+            Ok(s) => events.event(
+                if s.dropped > 0 {
+                    EventLevel::Warn
+                } else {
+                    EventLevel::Info
+                },
+                EventCode::NodeStop,
+                &format!(
+                    "journal {}: {} ticks, {} bytes{}",
+                    s.path.display(),
+                    s.records,
+                    s.bytes,
+                    if s.dropped > 0 {
+                        format!(", {} dropped on overflow: incomplete", s.dropped)
+                    } else {
+                        String::new()
+                    }
+                ),
+            ),
+            Err(e) => events.event(
+                EventLevel::Error,
+                EventCode::NodeStop,
+                &format!("journal: {e}"),
+            ),
+        }
+    }
+}
+
+/// Where the control node of incarnation `incarnation` journals: `control-<incarnation>.journal`
+/// in the run folder `valhil run` names in [`crate::journal::RUN_DIR_ENV`], else
+/// `runs/<stamp>-control-<incarnation>.journal`.
+pub fn journal_path(run_dir: Option<&std::path::Path>, incarnation: u64) -> std::path::PathBuf {
+    match run_dir {
+        Some(d) => d.join(format!("control-{incarnation}.journal")),
+        None => std::path::PathBuf::from("runs").join(format!(
+            "{}-control-{incarnation}.journal",
+            crate::supervisor::utc_stamp()
+        )),
+    }
 }
 
 /// Builds the control node with this process's identity and opens its streams (for
@@ -193,12 +255,34 @@ impl Ports<ControlNode> for ControlPorts {
 pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
     let (incarnation, token) = crate::supervision::control_identity_from_env()?;
     let node = ControlNode::new(&ctx.cfg, ControlIdentity { incarnation, token })?;
+    let journal = if ctx.cfg.run.journal {
+        let dir = std::env::var_os(crate::journal::RUN_DIR_ENV).map(std::path::PathBuf::from);
+        let path = journal_path(dir.as_deref(), incarnation);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).with_context(|| {
+                format!("creating {} (config key run.journal)", parent.display())
+            })?;
+        }
+        let header = JournalHeader::new(NodeName::Control.name(), incarnation, &ctx.cfg)?;
+        let w = JournalWriter::create(&path, header, crate::journal::DEFAULT_RING_RECORDS)
+            .context("config key run.journal")?;
+        ctx.event(
+            EventLevel::Info,
+            EventCode::NodeStart,
+            &format!("journaling the control node's ticks to {}", path.display()),
+        );
+        Some(w)
+    } else {
+        None
+    };
     let s = &ctx.services;
     let ports = ControlPorts {
         state: s.subscriber::<StateEstimate>(Stream::State)?,
         feedback: s.subscriber::<ActuatorFeedback>(Stream::Feedback)?,
         command: s.publisher::<ActuatorCommand>(Stream::Command)?,
         setpoint: s.publisher::<SetpointSample>(Stream::Setpoint)?,
+        journal,
+        last_input: ControlInput::default(),
     };
     Ok((node, ports))
 }

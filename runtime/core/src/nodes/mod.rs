@@ -273,6 +273,17 @@ pub trait Ports<N: Node> {
     fn read(&mut self) -> N::Input;
     /// Publishes a tick's outputs.
     fn write(&mut self, output: &N::Output);
+    /// Called after each tick that succeeded, after [`Ports::write`], with the tick and its
+    /// output: where ports journal a tick (the control node's, see [`crate::journal`]). It
+    /// must not block. Default: nothing.
+    fn after_tick(&mut self, tick: &Tick, output: &N::Output) {
+        let _ = (tick, output);
+    }
+    /// Called once, after [`Node::stop`]: ports close what they opened (a journal) and report
+    /// on `events`. Default: nothing.
+    fn close(&mut self, events: &mut dyn EventSink) {
+        let _ = events;
+    }
 }
 
 /// What every node process needs: the config, the services and a stop flag.
@@ -464,6 +475,7 @@ fn drive<N: Node, P: Ports<N>>(ctx: &mut NodeContext, node: &mut N, ports: &mut 
             match node.tick(tick, input, ctx) {
                 Ok(out) => {
                     ports.write(&out);
+                    ports.after_tick(tick, &out);
                     ControlFlow::Continue(())
                 }
                 Err(e) => {
@@ -475,6 +487,7 @@ fn drive<N: Node, P: Ports<N>>(ctx: &mut NodeContext, node: &mut N, ports: &mut 
         |h| hp.publish(h),
     );
     let stopped = node.stop(samples::now_ns(), ctx);
+    ports.close(ctx);
     if let Some(e) = error {
         return Err(e);
     }

@@ -68,6 +68,8 @@ pub struct RunOptions {
     pub candump: Option<PathBuf>,
     /// Do not start the logger, whatever `[run] logger` says.
     pub no_logger: bool,
+    /// Journal the control node's ticks (sets `run.journal`).
+    pub journal: bool,
 }
 
 /// Exit status of `valhil run`, so that scripts and CI can tell outcomes apart. When several

@@ -85,6 +85,8 @@ pub(super) struct Spawner {
     pub(super) secret: u64,
     /// Incarnations of the control node started so far.
     pub(super) control_incarnations: u64,
+    /// The run folder (the control node's journal goes there).
+    pub(super) run_dir: PathBuf,
 }
 
 impl Spawner {
@@ -114,10 +116,12 @@ impl Spawner {
             }
             NodeName::Control => {
                 let n = self.control_incarnations + 1;
-                cmd.env(sv::CONTROL_INCARNATION_ENV, n.to_string()).env(
-                    sv::CONTROL_TOKEN_ENV,
-                    sv::incarnation_token(self.secret, n).to_string(),
-                );
+                cmd.env(sv::CONTROL_INCARNATION_ENV, n.to_string())
+                    .env(
+                        sv::CONTROL_TOKEN_ENV,
+                        sv::incarnation_token(self.secret, n).to_string(),
+                    )
+                    .env(crate::journal::RUN_DIR_ENV, &self.run_dir);
             }
             _ => {}
         }

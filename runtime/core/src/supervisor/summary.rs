@@ -181,6 +181,10 @@ pub struct RunSummary {
     pub state_to_command_median_us: f64,
     /// The run folder (config, logs).
     pub run_dir: PathBuf,
+    /// The journals the run's nodes wrote (`run.journal`; only the control node's so far),
+    /// one per incarnation, for `valhil replay`.
+    #[serde(default)]
+    pub journals: Vec<PathBuf>,
     /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`), also when
     /// it is only partly written (see [`Self::rrd_status`]).
     pub rrd: Option<PathBuf>,
@@ -305,6 +309,13 @@ impl RunSummary {
                 },
                 c.display(),
                 super::canlog::candump_iface(&self.bus)
+            );
+        }
+        for j in &self.journals {
+            s += &format!(
+                "  journal: {} (replay it with `valhil replay {}`)\n",
+                j.display(),
+                j.display()
             );
         }
         if let Some(rrd) = &self.rrd {
@@ -636,6 +647,7 @@ mod tests {
             lost_samples: 0,
             state_to_command_median_us: 180.0,
             run_dir: "/tmp/run".into(),
+            journals: Vec::new(),
             rrd: Some("/tmp/x.rrd".into()),
             rrd_status: Some(RrdStatus::Partial),
             logger_samples: Some(1_000_000),
@@ -726,6 +738,7 @@ mod tests {
             "lost_samples",
             "state_to_command_median_us",
             "run_dir",
+            "journals",
             "rrd",
             "rrd_status",
             "logger_samples",

@@ -46,6 +46,9 @@ pub fn resolve_config(opts: &RunOptions) -> Result<Config> {
     if let Some(b) = &opts.bus {
         cfg.run.bus = b.clone();
     }
+    if opts.journal {
+        cfg.run.journal = true;
+    }
     if cfg.run.prefix.is_empty() {
         cfg.run.prefix = format!("run{}", std::process::id());
     }
@@ -53,6 +56,19 @@ pub fn resolve_config(opts: &RunOptions) -> Result<Config> {
         .map_err(anyhow::Error::msg)
         .context("command-line overrides")?;
     Ok(cfg)
+}
+
+/// The journals in the run folder, sorted (`control-1.journal`, `control-2.journal`, ...).
+fn journals_in(run_dir: &std::path::Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(run_dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "journal"))
+        .collect();
+    v.sort();
+    v
 }
 
 /// `YYYYMMDDTHHMMSSZ` for now, UTC.
@@ -226,6 +242,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         prefix: prefix.clone(),
         secret: crate::supervision::new_secret(),
         control_incarnations: 0,
+        run_dir: run_dir.clone(),
     };
     let want_pty = cfg.run.tic.ports.iter().any(|p| p == "emulated");
     let mut procs: Vec<NodeProc> = Vec::new();
@@ -534,6 +551,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         candump_lost_lines: can.log_errors,
         lost_samples: lost,
         state_to_command_median_us: 0.0,
+        journals: journals_in(&run_dir),
         run_dir,
         rrd,
         rrd_status,

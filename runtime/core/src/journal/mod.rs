@@ -1,0 +1,701 @@
+//! Journals of a node's ticks, for deterministic replay (`valhil replay`).
+//!
+//! Only the control node is journaled so far; the plant, sensors and actuators nodes are
+//! not. A journal is one file per node incarnation, compact binary, little-endian:
+//!
+//! | bytes | field |
+//! |---|---|
+//! | 8 | magic `VALHILJ\0` |
+//! | 2 | format version ([`FORMAT_VERSION`]) |
+//! | 2 | flags: bit 0 closed by its writer, bit 1 records were dropped (ring overflow) |
+//! | 4 | header length (bytes, CRC included) |
+//! | 8 | records written |
+//! | 8 | records dropped on overflow |
+//! | 8 | incarnation of the node |
+//! | 2 + n | valhil version (UTF-8) |
+//! | 2 + n | node name |
+//! | 4 + n | the resolved config as TOML text |
+//! | 4 | CRC-32 (IEEE) of the header bytes before it |
+//!
+//! The first 16 bytes keep this layout in every format version, so that any version's
+//! reader can name the version it found. The header is written when the journal opens
+//! (flags 0) and rewritten when it closes, so a journal whose writer never closed it (the
+//! process was killed) or that dropped records says so: it is *incomplete*, never silently
+//! short. Then one record per tick:
+//!
+//! | bytes | field |
+//! |---|---|
+//! | 4 | payload length n |
+//! | n | payload (for the control node: [`ControlRecord`]) |
+//! | 4 | CRC-32 of the length and the payload |
+//!
+//! A control record's payload is the [`Tick`] (7 × u64: index, seq, deadline (scheduled)
+//! and wake (actual) time, skipped, period, start), then the `state` input (a presence byte,
+//! 0 or 1, then the sample when present), the `feedback` input (likewise) and the output (a
+//! presence byte, then the command and the setpoint). Samples are stored field by field in
+//! declaration order without padding ([`codec`]), so a record holds every bit of every field.
+//!
+//! Recording never blocks the loop: [`JournalWriter::push`] copies the record into a
+//! preallocated lock-free ring ([`crossbeam::queue::ArrayQueue`]) and a writer thread encodes
+//! and writes it; when the ring is full the record is dropped and counted.
+//!
+//! ```
+//! use valhil_core::config::Config;
+//! use valhil_core::journal::{ControlRecord, Journal, JournalHeader, JournalWriter};
+//! use valhil_core::rtloop::Tick;
+//!
+//! let dir = std::env::temp_dir().join(format!("valhil-journal-doc-{}", std::process::id()));
+//! std::fs::create_dir_all(&dir)?;
+//! let path = dir.join("control-1.journal");
+//! let header = JournalHeader::new("control", 1, &Config::default())?;
+//! let w = JournalWriter::create(&path, header, 64)?;
+//! w.push(ControlRecord { tick: Tick { index: 0, seq: 0, deadline_ns: 5, wake_ns: 6, skipped: 0,
+//!        period_ns: 1_000_000, start_ns: 5 }, ..ControlRecord::default() });
+//! let stats = w.close()?;
+//! assert_eq!((stats.records, stats.dropped), (1, 0));
+//! let j = Journal::open(&path)?;
+//! assert!(j.header.is_complete());
+//! assert_eq!(j.records.len(), 1);
+//! assert_eq!(j.records[0].tick.wake_ns, 6);
+//! # std::fs::remove_dir_all(&dir)?;
+//! # Ok::<(), anyhow::Error>(())
+//! ```
+
+pub mod codec;
+pub mod crc;
+pub mod replay;
+
+use std::fs::File;
+use std::io::{Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use crossbeam::queue::ArrayQueue;
+
+use crate::config::Config;
+use crate::ipc::samples::{ActuatorCommand, ActuatorFeedback, SetpointSample, StateEstimate};
+use crate::nodes::control::{ControlInput, ControlOutput};
+use crate::rtloop::Tick;
+use codec::{Fields, Reader};
+
+/// The journal's magic bytes.
+pub const MAGIC: [u8; 8] = *b"VALHILJ\0";
+/// The format version this valhil writes and reads.
+pub const FORMAT_VERSION: u16 = 1;
+/// Header flag: the writer closed the journal.
+pub const FLAG_CLOSED: u16 = 1;
+/// Header flag: records were dropped because the ring was full.
+pub const FLAG_DROPPED: u16 = 2;
+/// The valhil version journals record.
+pub const VALHIL_VERSION: &str = env!("CARGO_PKG_VERSION");
+/// The largest record payload a reader accepts (bytes); a control record is under 700.
+pub const MAX_RECORD_BYTES: u32 = 64 * 1024;
+/// The ring of a control node's journal: 4 s of ticks at 1 kHz.
+pub const DEFAULT_RING_RECORDS: usize = 4096;
+
+/// The environment variable in which `valhil run` names the run folder to the control node,
+/// for its journal.
+pub const RUN_DIR_ENV: &str = "VALHIL_RUN_DIR";
+
+/// The fixed part of the header: magic, version, flags, length, records, dropped, incarnation.
+const FIXED_HEADER: usize = 8 + 2 + 2 + 4 + 8 + 8 + 8;
+
+/// What can be wrong with a journal; each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum JournalError {
+    /// The file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Not a journal, or a header that does not hold together.
+    #[error("{path}: {what}")]
+    BadHeader {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, with the offset.
+        what: String,
+    },
+    /// Written by a format version this valhil does not read.
+    #[error(
+        "{path}: journal format version {found} (written by valhil {writer}); this valhil {ours} reads format version {FORMAT_VERSION}"
+    )]
+    Version {
+        /// The file.
+        path: PathBuf,
+        /// The version found.
+        found: u16,
+        /// The valhil version that wrote it, if the header could be read.
+        writer: String,
+        /// This valhil's version.
+        ours: &'static str,
+    },
+    /// A record that is cut short, fails its CRC or does not decode.
+    #[error("{path}: record {index} at byte offset {offset}: {what}")]
+    BadRecord {
+        /// The file.
+        path: PathBuf,
+        /// The record's number (0-based).
+        index: u64,
+        /// Its byte offset in the file.
+        offset: u64,
+        /// What is wrong.
+        what: String,
+    },
+    /// The journal is marked incomplete, or holds another number of records than it says.
+    #[error("{path}: incomplete journal: {what}")]
+    Incomplete {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        what: String,
+    },
+}
+
+/// A journal's header (see the module documentation for its layout).
+#[derive(Debug, Clone, PartialEq)]
+pub struct JournalHeader {
+    /// Format version.
+    pub format_version: u16,
+    /// [`FLAG_CLOSED`], [`FLAG_DROPPED`].
+    pub flags: u16,
+    /// Records written (0 until the journal is closed).
+    pub records: u64,
+    /// Records dropped on ring overflow.
+    pub dropped: u64,
+    /// The node's incarnation (1, 2, ... per restart; 0 when not started by `valhil run`).
+    pub incarnation: u64,
+    /// The valhil version that wrote it.
+    pub valhil_version: String,
+    /// The node's name (`control`).
+    pub node: String,
+    /// The resolved config the node ran, as TOML.
+    pub config_toml: String,
+}
+
+impl JournalHeader {
+    /// The header of a new journal of `node`'s incarnation `incarnation` running `cfg`.
+    pub fn new(node: &str, incarnation: u64, cfg: &Config) -> Result<Self, toml::ser::Error> {
+        Ok(Self {
+            format_version: FORMAT_VERSION,
+            flags: 0,
+            records: 0,
+            dropped: 0,
+            incarnation,
+            valhil_version: VALHIL_VERSION.to_string(),
+            node: node.to_string(),
+            config_toml: toml::to_string_pretty(cfg)?,
+        })
+    }
+
+    /// Closed by its writer with no record dropped.
+    pub fn is_complete(&self) -> bool {
+        self.flags & FLAG_CLOSED != 0 && self.flags & FLAG_DROPPED == 0 && self.dropped == 0
+    }
+
+    /// The encoded header, CRC included.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(FIXED_HEADER + 64 + self.config_toml.len());
+        out.extend_from_slice(&MAGIC);
+        out.extend_from_slice(&self.format_version.to_le_bytes());
+        out.extend_from_slice(&self.flags.to_le_bytes());
+        out.extend_from_slice(&0u32.to_le_bytes()); // length, set below
+        out.extend_from_slice(&self.records.to_le_bytes());
+        out.extend_from_slice(&self.dropped.to_le_bytes());
+        out.extend_from_slice(&self.incarnation.to_le_bytes());
+        for s in [&self.valhil_version, &self.node] {
+            let b = &s.as_bytes()[..s.len().min(u16::MAX as usize)];
+            out.extend_from_slice(&(b.len() as u16).to_le_bytes());
+            out.extend_from_slice(b);
+        }
+        let c = self.config_toml.as_bytes();
+        out.extend_from_slice(&(c.len() as u32).to_le_bytes());
+        out.extend_from_slice(c);
+        let len = (out.len() + 4) as u32;
+        out[12..16].copy_from_slice(&len.to_le_bytes());
+        let crc = crc::crc32(&out);
+        out.extend_from_slice(&crc.to_le_bytes());
+        out
+    }
+
+    /// Decodes the header at the start of `bytes` (the file `path`); returns it and its
+    /// length.
+    pub fn decode(path: &Path, bytes: &[u8]) -> Result<(Self, usize), JournalError> {
+        let bad = |what: String| JournalError::BadHeader {
+            path: path.to_path_buf(),
+            what,
+        };
+        if bytes.len() < 16 {
+            return Err(bad(format!(
+                "{} bytes: too short to be a valhil journal (the header alone takes at least {} bytes)",
+                bytes.len(),
+                FIXED_HEADER + 14
+            )));
+        }
+        if bytes[..8] != MAGIC {
+            return Err(bad(format!(
+                "not a valhil journal: the first 8 bytes are {:02x?}, not the magic `VALHILJ\\0`",
+                &bytes[..8]
+            )));
+        }
+        let u16_at = |o: usize| u16::from_le_bytes([bytes[o], bytes[o + 1]]);
+        let version = u16_at(8);
+        let flags = u16_at(10);
+        let len = u32::from_le_bytes(bytes[12..16].try_into().unwrap_or_default()) as usize;
+        if len < FIXED_HEADER + 14 || len > bytes.len() {
+            return Err(bad(format!(
+                "header length {len} (bytes 12..16) is impossible for a file of {} bytes",
+                bytes.len()
+            )));
+        }
+        let stored = u32::from_le_bytes(bytes[len - 4..len].try_into().unwrap_or_default());
+        let computed = crc::crc32(&bytes[..len - 4]);
+        if stored != computed {
+            return Err(bad(format!(
+                "header CRC mismatch: stored {stored:#010x} at byte offset {}, computed {computed:#010x} over bytes 0..{}",
+                len - 4,
+                len - 4
+            )));
+        }
+        let mut r = Reader::new(&bytes[16..len - 4]);
+        let short = || bad("the header's fields run past its length".to_string());
+        let records = u64::get(&mut r).ok_or_else(short)?;
+        let dropped = u64::get(&mut r).ok_or_else(short)?;
+        let incarnation = u64::get(&mut r).ok_or_else(short)?;
+        let mut text = |wide: bool| -> Result<String, JournalError> {
+            let n = if wide {
+                u32::get(&mut r).ok_or_else(short)? as usize
+            } else {
+                usize::from(u16::from_le_bytes(
+                    r.take(2).ok_or_else(short)?.try_into().unwrap_or_default(),
+                ))
+            };
+            let b = r.take(n).ok_or_else(short)?;
+            String::from_utf8(b.to_vec()).map_err(|e| bad(format!("header text: {e}")))
+        };
+        let valhil_version = text(false)?;
+        if version != FORMAT_VERSION {
+            return Err(JournalError::Version {
+                path: path.to_path_buf(),
+                found: version,
+                writer: valhil_version,
+                ours: VALHIL_VERSION,
+            });
+        }
+        let node = text(false)?;
+        let config_toml = text(true)?;
+        Ok((
+            Self {
+                format_version: version,
+                flags,
+                records,
+                dropped,
+                incarnation,
+                valhil_version,
+                node,
+                config_toml,
+            },
+            len,
+        ))
+    }
+}
+
+/// One tick of the control node: the tick, what it read and what it published.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlRecord {
+    /// The tick (scheduled `deadline_ns`, actual `wake_ns`).
+    pub tick: Tick,
+    /// The inputs it read.
+    pub input: ControlInput,
+    /// What it published.
+    pub output: Option<ControlOutput>,
+}
+
+impl Default for ControlRecord {
+    fn default() -> Self {
+        Self {
+            tick: Tick {
+                index: 0,
+                seq: 0,
+                deadline_ns: 0,
+                wake_ns: 0,
+                skipped: 0,
+                period_ns: 0,
+                start_ns: 0,
+            },
+            input: ControlInput::default(),
+            output: None,
+        }
+    }
+}
+
+fn put_opt<T: Fields>(v: &Option<T>, out: &mut Vec<u8>) {
+    match v {
+        Some(s) => {
+            out.push(1);
+            s.put(out);
+        }
+        None => out.push(0),
+    }
+}
+
+fn get_opt<T: Fields>(r: &mut Reader<'_>, what: &str) -> Result<Option<T>, String> {
+    let at = r.position();
+    match r.take(1).map(|b| b[0]) {
+        Some(0) => Ok(None),
+        Some(1) => T::get(r)
+            .map(Some)
+            .ok_or_else(|| format!("{what} runs past the record's end")),
+        Some(b) => Err(format!(
+            "{what}: presence byte {b} at payload offset {at} (0 or 1 expected)"
+        )),
+        None => Err(format!("{what}: the record ends before it")),
+    }
+}
+
+impl ControlRecord {
+    /// Appends the record's payload.
+    pub fn encode(&self, out: &mut Vec<u8>) {
+        self.tick.put(out);
+        put_opt(&self.input.state, out);
+        put_opt(&self.input.feedback, out);
+        match &self.output {
+            Some(o) => {
+                out.push(1);
+                o.command.put(out);
+                o.setpoint.put(out);
+            }
+            None => out.push(0),
+        }
+    }
+
+    /// Decodes a payload; the message says what is wrong.
+    pub fn decode(payload: &[u8]) -> Result<Self, String> {
+        let mut r = Reader::new(payload);
+        let tick = Tick::get(&mut r).ok_or("the tick runs past the record's end")?;
+        let state = get_opt::<StateEstimate>(&mut r, "input `state`")?;
+        let feedback = get_opt::<ActuatorFeedback>(&mut r, "input `feedback`")?;
+        let output = match get_opt::<ActuatorCommand>(&mut r, "output `command`")? {
+            Some(command) => {
+                let setpoint = SetpointSample::get(&mut r)
+                    .ok_or("output `setpoint` runs past the record's end")?;
+                Some(ControlOutput { command, setpoint })
+            }
+            None => None,
+        };
+        if r.remaining() != 0 {
+            return Err(format!(
+                "{} bytes left over after the output",
+                r.remaining()
+            ));
+        }
+        Ok(Self {
+            tick,
+            input: ControlInput { state, feedback },
+            output,
+        })
+    }
+}
+
+/// Appends one framed record (length, payload, CRC) to `out`.
+pub fn frame_record(rec: &ControlRecord, out: &mut Vec<u8>) {
+    let start = out.len();
+    out.extend_from_slice(&0u32.to_le_bytes());
+    rec.encode(out);
+    let n = (out.len() - start - 4) as u32;
+    out[start..start + 4].copy_from_slice(&n.to_le_bytes());
+    let crc = crc::crc32(&out[start..]);
+    out.extend_from_slice(&crc.to_le_bytes());
+}
+
+/// What a closed journal holds.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct JournalStats {
+    /// The file.
+    pub path: PathBuf,
+    /// Records written.
+    pub records: u64,
+    /// Records dropped on overflow (the journal is then marked incomplete).
+    pub dropped: u64,
+    /// File size (bytes).
+    pub bytes: u64,
+}
+
+struct Shared {
+    ring: ArrayQueue<ControlRecord>,
+    dropped: AtomicU64,
+    done: AtomicBool,
+}
+
+/// Writes a journal: the loop thread [`push`](Self::push)es records into a preallocated
+/// ring, a writer thread writes them. [`close`](Self::close) (or drop) finishes the file.
+pub struct JournalWriter {
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<Result<(File, u64), std::io::Error>>>,
+    header: JournalHeader,
+    path: PathBuf,
+}
+
+/// How long the writer thread waits for records when the ring is empty.
+const WRITER_IDLE: Duration = Duration::from_millis(5);
+
+impl JournalWriter {
+    /// Creates `path` (truncating it), writes the header and starts the writer thread, with
+    /// a ring of `ring_records` records.
+    pub fn create(
+        path: &Path,
+        mut header: JournalHeader,
+        ring_records: usize,
+    ) -> Result<Self, JournalError> {
+        let io = |source| JournalError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        header.flags = 0;
+        header.records = 0;
+        header.dropped = 0;
+        let mut file = File::create(path).map_err(io)?;
+        file.write_all(&header.encode()).map_err(io)?;
+        let shared = Arc::new(Shared {
+            ring: ArrayQueue::new(ring_records.max(1)),
+            dropped: AtomicU64::new(0),
+            done: AtomicBool::new(false),
+        });
+        let s = shared.clone();
+        let thread = std::thread::Builder::new()
+            .name("valhil-journal".into())
+            .spawn(move || write_records(file, &s))
+            .map_err(io)?;
+        Ok(Self {
+            shared,
+            thread: Some(thread),
+            header,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// The journal's file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Copies `rec` into the ring (no allocation, no lock, no I/O); when the ring is full the
+    /// record is dropped and counted.
+    pub fn push(&self, rec: ControlRecord) {
+        if self.shared.ring.push(rec).is_err() {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Records dropped so far.
+    pub fn dropped(&self) -> u64 {
+        self.shared.dropped.load(Ordering::Relaxed)
+    }
+
+    /// Writes what is left in the ring, rewrites the header (closed; dropped records
+    /// counted and flagged) and syncs the file.
+    pub fn close(mut self) -> Result<JournalStats, JournalError> {
+        self.finish()
+    }
+
+    fn finish(&mut self) -> Result<JournalStats, JournalError> {
+        let io = |source| JournalError::Io {
+            path: self.path.clone(),
+            source,
+        };
+        let Some(thread) = self.thread.take() else {
+            return Err(io(std::io::Error::other("journal already closed")));
+        };
+        self.shared.done.store(true, Ordering::Release);
+        thread.thread().unpark();
+        let (mut file, records) = thread
+            .join()
+            .map_err(|_| {
+                io(std::io::Error::other(
+                    "the journal's writer thread panicked",
+                ))
+            })?
+            .map_err(io)?;
+        let dropped = self.dropped();
+        let mut h = self.header.clone();
+        h.records = records;
+        h.dropped = dropped;
+        h.flags = FLAG_CLOSED | if dropped > 0 { FLAG_DROPPED } else { 0 };
+        file.seek(SeekFrom::Start(0)).map_err(io)?;
+        file.write_all(&h.encode()).map_err(io)?;
+        file.sync_all().map_err(io)?;
+        let bytes = file.metadata().map_err(io)?.len();
+        Ok(JournalStats {
+            path: self.path.clone(),
+            records,
+            dropped,
+            bytes,
+        })
+    }
+}
+
+impl Drop for JournalWriter {
+    fn drop(&mut self) {
+        if self.thread.is_some()
+            && let Err(e) = self.finish()
+        {
+            eprintln!("valhil: closing the journal: {e}");
+        }
+    }
+}
+
+fn write_records(file: File, s: &Shared) -> Result<(File, u64), std::io::Error> {
+    let mut w = std::io::BufWriter::with_capacity(1 << 16, file);
+    let mut buf = Vec::with_capacity(1024);
+    let mut records = 0u64;
+    loop {
+        let finishing = s.done.load(Ordering::Acquire);
+        let mut wrote = false;
+        while let Some(rec) = s.ring.pop() {
+            buf.clear();
+            frame_record(&rec, &mut buf);
+            w.write_all(&buf)?;
+            records += 1;
+            wrote = true;
+        }
+        if finishing {
+            break;
+        }
+        if !wrote {
+            w.flush()?;
+            std::thread::park_timeout(WRITER_IDLE);
+        }
+    }
+    w.flush()?;
+    let file = w.into_inner().map_err(|e| e.into_error())?;
+    Ok((file, records))
+}
+
+/// A journal read back and checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Journal {
+    /// The file.
+    pub path: PathBuf,
+    /// Its header.
+    pub header: JournalHeader,
+    /// Its records, in order.
+    pub records: Vec<ControlRecord>,
+}
+
+impl Journal {
+    /// Reads and checks `path`: refuses an incomplete journal (see [`Journal::parse`]).
+    pub fn open(path: &Path) -> Result<Self, JournalError> {
+        Self::open_with(path, false)
+    }
+
+    /// Reads `path`; with `allow_incomplete`, a journal its writer did not close or that
+    /// dropped records is read as far as it holds good records.
+    pub fn open_with(path: &Path, allow_incomplete: bool) -> Result<Self, JournalError> {
+        let bytes = std::fs::read(path).map_err(|source| JournalError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(path, &bytes, allow_incomplete)
+    }
+
+    /// Checks and decodes a journal's bytes (named `path` in errors): the magic, the format
+    /// version, the header's CRC, each record's length, CRC and content, the completeness
+    /// flags and the header's record count.
+    pub fn parse(path: &Path, bytes: &[u8], allow_incomplete: bool) -> Result<Self, JournalError> {
+        let (header, mut off) = JournalHeader::decode(path, bytes)?;
+        let incomplete = |what: String| JournalError::Incomplete {
+            path: path.to_path_buf(),
+            what,
+        };
+        if !allow_incomplete {
+            if header.flags & FLAG_CLOSED == 0 {
+                return Err(incomplete(
+                    "its writer never closed it (the node was killed, or is still running); --allow-incomplete replays the records it holds".into(),
+                ));
+            }
+            if header.flags & FLAG_DROPPED != 0 || header.dropped > 0 {
+                return Err(incomplete(format!(
+                    "{} records were dropped when the journal's ring overflowed",
+                    header.dropped
+                )));
+            }
+        }
+        if header.node != "control" {
+            return Err(JournalError::BadHeader {
+                path: path.to_path_buf(),
+                what: format!(
+                    "a journal of the `{}` node; only the control node's journals can be read so far",
+                    header.node
+                ),
+            });
+        }
+        let mut records = Vec::new();
+        while off < bytes.len() {
+            let index = records.len() as u64;
+            let bad = |what: String| JournalError::BadRecord {
+                path: path.to_path_buf(),
+                index,
+                offset: off as u64,
+                what,
+            };
+            let rest = &bytes[off..];
+            let truncated = |what: &str| {
+                if allow_incomplete && header.flags & FLAG_CLOSED == 0 {
+                    None
+                } else {
+                    Some(bad(format!(
+                        "truncated: {what} ({} bytes left in the file)",
+                        rest.len()
+                    )))
+                }
+            };
+            if rest.len() < 4 {
+                match truncated("the record's length is cut short") {
+                    Some(e) => return Err(e),
+                    None => break,
+                }
+            }
+            let n = u32::from_le_bytes(rest[..4].try_into().unwrap_or_default());
+            if n > MAX_RECORD_BYTES {
+                return Err(bad(format!(
+                    "payload length {n} exceeds the largest record ({MAX_RECORD_BYTES} bytes)"
+                )));
+            }
+            let total = 4 + n as usize + 4;
+            if rest.len() < total {
+                match truncated(&format!("the record needs {total} bytes")) {
+                    Some(e) => return Err(e),
+                    None => break,
+                }
+            }
+            let stored = u32::from_le_bytes(rest[total - 4..total].try_into().unwrap_or_default());
+            let computed = crc::crc32(&rest[..total - 4]);
+            if stored != computed {
+                return Err(bad(format!(
+                    "CRC mismatch: stored {stored:#010x}, computed {computed:#010x}"
+                )));
+            }
+            let rec = ControlRecord::decode(&rest[4..total - 4]).map_err(bad)?;
+            records.push(rec);
+            off += total;
+        }
+        if header.flags & FLAG_CLOSED != 0 && header.records != records.len() as u64 {
+            return Err(incomplete(format!(
+                "the header counts {} records, the file holds {}",
+                header.records,
+                records.len()
+            )));
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            header,
+            records,
+        })
+    }
+}
