@@ -1,13 +1,14 @@
 //! `valhil`: the command line of the valhil HIL runtime.
 //!
 //! This file holds the clap tree and the dispatch; each command group has its module:
-//! [`run`] (run, node, arm, disarm, clean), [`experiment`] (experiment, tune), [`bench`],
+//! [`run`] (run, node, arm, disarm, clean), [`replay`], [`experiment`] (experiment, tune), [`bench`],
 //! [`emulate`] and [`config`].
 
 mod bench;
 mod config;
 mod emulate;
 mod experiment;
+mod replay;
 mod run;
 
 use anyhow::{Context, Result};
@@ -57,6 +58,10 @@ enum Command {
     /// start; 4 the actuators entered failsafe; 5 the plant crashed. When several apply, the
     /// highest wins.
     Run(run::RunArgs),
+    /// Replay journals (`valhil run --journal`) on the recorded inputs and compare every
+    /// output bit for bit; exit status 1 on any difference. Only the control node is
+    /// journaled so far.
+    Replay(replay::ReplayArgs),
     /// Run one node of a HIL run (`valhil run` starts them; systemd units too).
     Node(run::NodeArgs),
     /// Arm the actuators of a run (waits for the actuator node to confirm).
@@ -123,6 +128,7 @@ fn main() -> Result<()> {
         Command::Bench { what } => bench::bench(what),
         Command::Run(a) => run::run(a),
         Command::Node(a) => run::node(a),
+        Command::Replay(a) => replay::replay(a),
         Command::Arm { prefix } => run::operator(&prefix, true),
         Command::Disarm { prefix } => run::operator(&prefix, false),
         Command::Clean { prefix, json } => run::clean(prefix.as_deref(), json),
