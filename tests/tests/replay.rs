@@ -2,7 +2,7 @@
 //! differences: once with `--journal`, once with `run.journal = true` in the config. The
 //! other three nodes are not journaled yet.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use valhil_tests::run::{Run, scratch, serial, unique, valhil, write_config};
 
@@ -50,7 +50,7 @@ fn record(tag: &str, extra: &[&str], journal_key: bool) -> (PathBuf, u64, PathBu
     (path, ticks, dir)
 }
 
-fn replays_identically(path: &PathBuf, ticks: u64, dir: &std::path::Path) {
+fn replays_identically(path: &Path, ticks: u64, dir: &Path) {
     let o = valhil(&["replay", path.to_str().unwrap()], dir);
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(

@@ -42,7 +42,7 @@ fn write_journal(path: &Path) {
                 attitude_rad: [0.002 * (i as f64 * 0.01).sin(), 0.0, 0.0],
                 ..StateEstimate::default()
             }),
-            feedback: (i % 5 == 0).then_some(ActuatorFeedback {
+            feedback: i.is_multiple_of(5).then_some(ActuatorFeedback {
                 armed: u8::from(i >= 20),
                 ..ActuatorFeedback::default()
             }),

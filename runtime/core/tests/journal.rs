@@ -39,7 +39,7 @@ fn scripted_input(i: u64) -> ControlInput {
     let now = T0 + i * PERIOD;
     let t = i as f64 * 1e-3;
     let gap = (1500..1620).contains(&i);
-    let state = (i >= 5 && i % 3 != 0 && !gap).then(|| StateEstimate {
+    let state = (i >= 5 && !i.is_multiple_of(3) && !gap).then(|| StateEstimate {
         timestamp_ns: now - 400_000,
         sequence: i,
         position_m: [0.02 * (3.0 * t).sin(), 0.01 * t, (0.4 * t).min(1.0)],
