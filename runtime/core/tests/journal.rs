@@ -360,3 +360,35 @@ fn small_journal_cached() -> Vec<u8> {
     static B: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
     B.get_or_init(small_journal).clone()
 }
+
+/// Overflow is counted, never silent: every pushed record is either written or counted as
+/// dropped, and a journal that dropped any is read back as incomplete (with
+/// `allow_incomplete`, the records written). How many a one-record ring drops depends on
+/// the writer thread's scheduling; the accounting holds whatever it is.
+#[test]
+fn overflow_is_counted_and_marks_the_journal_incomplete() {
+    let dir = temp_dir("overflow");
+    let path = dir.join("control-1.journal");
+    let header = JournalHeader::new("control", 1, &config()).unwrap();
+    let w = JournalWriter::create(&path, header, 1).unwrap();
+    let n = 20_000u64;
+    for i in 0..n {
+        w.push(ControlRecord {
+            tick: tick(i),
+            input: scripted_input(i),
+            output: None,
+        });
+    }
+    let s = w.close().unwrap();
+    assert_eq!(s.records + s.dropped, n, "{s:?}");
+    if s.dropped > 0 {
+        let m = Journal::open(&path).unwrap_err().to_string();
+        assert!(
+            m.contains(&format!("{} records were dropped", s.dropped)),
+            "{m}"
+        );
+    }
+    let j = Journal::open_with(&path, true).unwrap();
+    assert_eq!(j.records.len() as u64, s.records);
+    assert_eq!(j.header.dropped, s.dropped);
+}
