@@ -327,6 +327,12 @@ impl<B: CanBus> CanBus for FaultyBus<B> {
         }
     }
 
+    /// The inner bus's: a frame the fault holds back is not sent yet, so the stamp stays
+    /// that of the last frame that really went out.
+    fn last_send_ns(&self) -> Option<u64> {
+        self.inner.last_send_ns()
+    }
+
     fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
         if self.bypass {
             return self.inner.try_recv_timestamped();

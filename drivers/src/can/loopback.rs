@@ -106,6 +106,7 @@ impl LoopbackBus {
             rx,
             overruns,
             stats: BusStats::default(),
+            last_send_ns: None,
         }
     }
 
@@ -122,6 +123,7 @@ pub struct LoopbackParticipant {
     rx: Receiver<TimestampedFrame>,
     overruns: Arc<AtomicU64>,
     stats: BusStats,
+    last_send_ns: Option<u64>,
 }
 
 impl std::fmt::Debug for LoopbackParticipant {
@@ -170,7 +172,12 @@ impl CanBus for LoopbackParticipant {
             }
         }
         self.stats.tx_frames += 1;
+        self.last_send_ns = Some(stamped.timestamp_ns);
         Ok(())
+    }
+
+    fn last_send_ns(&self) -> Option<u64> {
+        self.last_send_ns
     }
 
     fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {

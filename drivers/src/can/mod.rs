@@ -253,6 +253,15 @@ pub trait CanBus {
     /// A human-readable name of the bus (`vcan0`, `shm:bench`, `loopback`).
     fn name(&self) -> &str;
 
+    /// `CLOCK_MONOTONIC` time (ns) at which the last frame this participant sent left it:
+    /// the stamp the `shm` and `loopback` backends put on the frame, the moment the write to
+    /// the socket returned for `socketcan`. `None` before the first send, or for a backend
+    /// that does not know (the default). This is where end-to-end latency ends: the ESC
+    /// command frame's send time (see the actuators node).
+    fn last_send_ns(&self) -> Option<u64> {
+        None
+    }
+
     /// Receives one frame if one is waiting, without blocking.
     fn try_recv(&mut self) -> Result<Option<CanFrame>, CanError> {
         Ok(self.try_recv_timestamped()?.map(|f| f.frame))
@@ -308,6 +317,9 @@ impl<B: CanBus + ?Sized> CanBus for Box<B> {
     }
     fn name(&self) -> &str {
         (**self).name()
+    }
+    fn last_send_ns(&self) -> Option<u64> {
+        (**self).last_send_ns()
     }
 }
 

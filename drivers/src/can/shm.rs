@@ -150,6 +150,7 @@ pub struct ShmBus {
     queue: VecDeque<TimestampedFrame>,
     capacity: usize,
     stats: BusStats,
+    last_send_ns: Option<u64>,
 }
 
 impl std::fmt::Debug for ShmBus {
@@ -257,6 +258,7 @@ impl ShmBus {
             queue: VecDeque::with_capacity(capacity),
             capacity,
             stats: BusStats::default(),
+            last_send_ns: None,
         })
     }
 
@@ -340,6 +342,7 @@ impl CanBus for ShmBus {
             timestamp_ns: monotonic_ns(),
             frame: *frame,
         };
+        let sent_ns = sample.timestamp_ns;
         let loaned = match self.publisher.loan_uninit() {
             Ok(l) => l,
             Err(e) => {
@@ -353,6 +356,7 @@ impl CanBus for ShmBus {
         }
         self.next_sequence += 1;
         self.stats.tx_frames += 1;
+        self.last_send_ns = Some(sent_ns);
         if let Err(e) = self.notifier.notify() {
             let what = format!(
                 "notifying the other participants on {:?}: {e}",
@@ -386,6 +390,11 @@ impl CanBus for ShmBus {
 
     fn name(&self) -> &str {
         &self.bus
+    }
+
+    /// The send stamp of the last frame published (the one its receivers see).
+    fn last_send_ns(&self) -> Option<u64> {
+        self.last_send_ns
     }
 }
 

@@ -76,6 +76,7 @@ pub struct SocketCanBus {
     iface: String,
     socket: CanSocket,
     stats: BusStats,
+    last_send_ns: Option<u64>,
 }
 
 impl SocketCanBus {
@@ -139,6 +140,7 @@ impl SocketCanBus {
             iface: iface.to_string(),
             socket,
             stats: BusStats::default(),
+            last_send_ns: None,
         })
     }
 
@@ -227,6 +229,9 @@ impl CanBus for SocketCanBus {
         match self.socket.write_frame(&data) {
             Ok(()) => {
                 self.stats.tx_frames += 1;
+                // When the write returned: the frame is in the kernel's queue (tested in the
+                // vcan VM suite only; this machine's kernel has no CAN).
+                self.last_send_ns = Some(monotonic_ns());
                 Ok(())
             }
             Err(e) => Err(self.io_error("sending a frame", e)),
@@ -244,6 +249,10 @@ impl CanBus for SocketCanBus {
 
     fn stats(&self) -> BusStats {
         self.stats
+    }
+
+    fn last_send_ns(&self) -> Option<u64> {
+        self.last_send_ns
     }
 
     fn name(&self) -> &str {

@@ -100,6 +100,10 @@ pub struct SourceStamp {
     pub timestamp_us: u64,
     /// `now_ns` of the call that read it.
     pub received_ns: u64,
+    /// The bus stamp ([`crate::can::TimestampedFrame::timestamp_ns`]) of the frame that
+    /// completed the transfer: its send time on the `shm` bus, the moment it was read from the
+    /// socket on SocketCAN. Where the end-to-end latency of a HIL run starts.
+    pub frame_ns: u64,
 }
 
 /// The last GNSS solution's quality.
@@ -212,16 +216,24 @@ impl SensorReader {
     ) -> Result<usize, SensorReaderError> {
         let mut n = 0;
         while n < MAX_FRAMES_PER_POLL {
-            let Some(frame) = bus.try_recv()? else { break };
+            let Some(f) = bus.try_recv_timestamped()? else {
+                break;
+            };
             n += 1;
-            self.handle_frame(&frame, now_ns);
+            self.handle_frame_at(&f.frame, now_ns, f.timestamp_ns);
         }
         self.decoder.expire(now_ns);
         Ok(n)
     }
 
-    /// Takes one frame received at `now_ns`. Never panics.
+    /// Takes one frame received at `now_ns`, stamped `now_ns` too. Never panics.
     pub fn handle_frame(&mut self, frame: &CanFrame, now_ns: u64) {
+        self.handle_frame_at(frame, now_ns, now_ns);
+    }
+
+    /// Takes one frame read at `now_ns` whose bus stamp is `frame_ns` (kept as the source's
+    /// [`SourceStamp::frame_ns`] when it completes a message). Never panics.
+    pub fn handle_frame_at(&mut self, frame: &CanFrame, now_ns: u64, frame_ns: u64) {
         let Ok(Some(received)) = self.decoder.push(frame, now_ns) else {
             return;
         };
@@ -232,7 +244,7 @@ impl SensorReader {
             KnownMessage::AhrsSolution(s) => {
                 if self.config.ahrs_node_id.is_some_and(|id| id != source) {
                     self.counters.wrong_source += 1;
-                } else if self.apply_ahrs(s, source, now_ns) {
+                } else if self.apply_ahrs(s, source, now_ns, frame_ns) {
                     self.counters.ahrs_accepted += 1;
                 } else {
                     self.counters.invalid += 1;
@@ -249,7 +261,7 @@ impl SensorReader {
                 });
                 if f.status != FixStatus::Fix3d {
                     self.counters.no_fix += 1;
-                } else if self.apply_fix(f, source, now_ns) {
+                } else if self.apply_fix(f, source, now_ns, frame_ns) {
                     self.counters.gnss_accepted += 1;
                 } else {
                     self.counters.invalid += 1;
@@ -259,7 +271,7 @@ impl SensorReader {
         }
     }
 
-    fn apply_ahrs(&mut self, s: &AhrsSolution, source: u8, now_ns: u64) -> bool {
+    fn apply_ahrs(&mut self, s: &AhrsSolution, source: u8, now_ns: u64, frame_ns: u64) -> bool {
         let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
         if !(finite(&s.orientation_xyzw)
             && finite(&s.angular_velocity_rad_s)
@@ -281,11 +293,12 @@ impl SensorReader {
             node_id: source,
             timestamp_us: s.timestamp.usec,
             received_ns: now_ns,
+            frame_ns,
         });
         true
     }
 
-    fn apply_fix(&mut self, f: &Fix2, source: u8, now_ns: u64) -> bool {
+    fn apply_fix(&mut self, f: &Fix2, source: u8, now_ns: u64, frame_ns: u64) -> bool {
         if !f.ned_velocity_m_s.iter().all(|v| v.is_finite()) {
             return false;
         }
@@ -307,6 +320,7 @@ impl SensorReader {
             node_id: source,
             timestamp_us: f.timestamp.usec,
             received_ns: now_ns,
+            frame_ns,
         });
         true
     }

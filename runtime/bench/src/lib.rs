@@ -12,6 +12,7 @@
 //! - [`can`]: `valhil bench can`, the shm CAN bus's latency and the DroneCAN codec's cost.
 
 pub mod can;
+pub mod chain;
 pub mod faults;
 pub mod ipc;
 pub mod jitter;

@@ -89,6 +89,7 @@ fn every_sample_type_round_trips() {
             torque_saturated: [0, 0, 1],
             incarnation: 2,
             incarnation_token: 0xDEAD_BEEF,
+            source_timestamp_ns: t - 9,
         },
     );
     let mut fb = ActuatorFeedback {

@@ -1,4 +1,4 @@
-//! The bench group: `valhil bench sim|ipc|loop|logger|soak|can`, each a call into
+//! The bench group: `valhil bench sim|ipc|loop|logger|faults|chain|soak|can`, each a call into
 //! `valhil-bench` and a print of its report.
 
 use anyhow::{Context, Result};
@@ -80,6 +80,20 @@ pub enum BenchWhat {
         #[arg(long, default_value_t = 15.0, value_parser = f64_in(2.0, 3600.0, "s"))]
         duration_s: f64,
     },
+    /// Sensor frame sent to ESC command frame sent in each schedule (`run.schedule`: timer,
+    /// triggered), whole `valhil run`s alternated ABBA, next to the floor of the chain's hops
+    /// (the shm bus between processes, raw iceoryx2 sample + event wake-up) measured in the
+    /// same invocation; with the tracking RMS of each run.
+    Chain {
+        #[command(flatten)]
+        common: Common,
+        /// Pairs of runs, one per schedule each (1..=1000).
+        #[arg(long, default_value_t = 2, value_parser = usize_in(1, 1000))]
+        pairs: usize,
+        /// Cut each run short after this long (s, 5..=3600) [default: the whole mission].
+        #[arg(long, value_parser = f64_in(5.0, 3600.0, "s"))]
+        duration_s: Option<f64>,
+    },
     /// A long `valhil run` (the mission, then a hold): per node and the logger, RSS at the
     /// start and the end (growth target < 1 MB/h), deadline misses, lost samples, and the
     /// recording's size once a minute.
@@ -156,6 +170,19 @@ pub fn bench(what: BenchWhat) -> Result<()> {
                 return print_report(common.json, &r, |r| r.render());
             }
             let r = valhil_bench::logger::bench_logger(&exe, &dir, pairs, duration_s, fifo);
+            let _ = std::fs::remove_dir_all(&dir);
+            let r = r?;
+            print_report(common.json, &r, |r| r.render())
+        }
+        BenchWhat::Chain {
+            common,
+            pairs,
+            duration_s,
+        } => {
+            let exe = std::env::current_exe().context("finding this program's path")?;
+            let dir =
+                std::env::temp_dir().join(format!("valhil-bench-chain-{}", std::process::id()));
+            let r = valhil_bench::chain::bench_chain(&exe, &dir, pairs, duration_s);
             let _ = std::fs::remove_dir_all(&dir);
             let r = r?;
             print_report(common.json, &r, |r| r.render())

@@ -11,8 +11,8 @@ use valhil_core::config::Config;
 use valhil_core::ipc::samples::{ActuatorFeedback, StateEstimate};
 use valhil_core::journal::replay::{journal_config, replay_control, with_set};
 use valhil_core::journal::{
-    ControlRecord, FLAG_CLOSED, FLAG_DROPPED, Journal, JournalError, JournalHeader, JournalWriter,
-    crc,
+    ControlRecord, FLAG_CLOSED, FLAG_DROPPED, FORMAT_VERSION, Journal, JournalError, JournalHeader,
+    JournalWriter, crc,
 };
 use valhil_core::nodes::Node;
 use valhil_core::nodes::control::{ControlIdentity, ControlInput, ControlNode};
@@ -276,7 +276,10 @@ fn another_format_version_is_refused_naming_both_versions() {
     let m = e.to_string();
     assert!(matches!(e, JournalError::Version { found: 7, .. }), "{m}");
     assert!(m.contains("format version 7"), "{m}");
-    assert!(m.contains("reads format version 1"), "{m}");
+    assert!(
+        m.contains(&format!("reads format version {FORMAT_VERSION}")),
+        "{m}"
+    );
     assert!(m.contains(env!("CARGO_PKG_VERSION")), "{m}");
 }
 

@@ -96,6 +96,7 @@ pub fn blueprint() -> rerun::blueprint::Blueprint {
             series(
                 "latency",
                 &[
+                    "vehicle/feedback/sensor_to_esc_us",
                     "vehicle/command/state_to_command_us",
                     "vehicle/state/age_us",
                 ],

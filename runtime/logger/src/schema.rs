@@ -146,6 +146,7 @@ impl Channels for ActuatorFeedback {
         n.push(format!("{root}/failsafe_reason"));
         n.push(format!("{root}/armed"));
         n.push(format!("{root}/failsafe_count"));
+        n.push(format!("{root}/sensor_to_esc_us"));
         n
     }
 
@@ -173,6 +174,9 @@ impl Channels for ActuatorFeedback {
         out.push(f64::from(self.failsafe_reason));
         out.push(flag(self.armed));
         out.push(f64::from(self.failsafe_count));
+        // The whole path of this tick's ESC command frame: NaN (a gap in the plot) when the
+        // tick sent none that goes back to a sensor frame.
+        out.push(self.end_to_end_ns().map_or(f64::NAN, |ns| ns as f64 / 1e3));
     }
 }
 

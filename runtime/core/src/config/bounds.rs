@@ -116,6 +116,7 @@ pub const RANGES: &[(&str, Range)] = &[
     ("sim.control_every", r(1.0, 1000.0, "")),
     ("run.payload_kg", r(0.0, 100.0, "kg")),
     ("run.watchdog_timeout_s", r(0.001, 10.0, "s")),
+    ("run.trigger_timeout_s", r(0.0001, 1.0, "s")),
     ("run.max_restarts", r(0.0, 100.0, "")),
     ("run.restart_delay_s", r(0.0, 60.0, "s")),
     ("run.rates.plant_hz", r(1.0, 10_000.0, "Hz")),
@@ -458,6 +459,7 @@ pub fn check_bounded(cfg: &Config) -> Result<(), String> {
         ));
     }
     duration("run.restart_delay_s", run.restart_delay_s)?;
+    duration("run.trigger_timeout_s", run.trigger_timeout_s)?;
     duration("plant.sensors.delay_s", cfg.plant.sensors.delay_s)?;
     duration(
         "plant.rotor.time_constant_s",

@@ -48,6 +48,55 @@ impl Default for SimConfig {
     }
 }
 
+/// How the sensors, control and actuators loops are scheduled (`run.schedule`). The plant,
+/// which stands in for the hardware, always runs on its timer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// Each loop wakes on its own timer at `run.rates.<node>_hz` and reads the newest input:
+    /// every hop waits up to a period.
+    #[default]
+    Timer,
+    /// Each loop wakes when its input arrives: sensors on a sensor transfer on the bus (a
+    /// completed AHRS solution), control on a new `state`, actuators on a new `command`
+    /// (iceoryx2 events, no polling). No trigger within `run.trigger_timeout_s` of the last
+    /// tick and the tick runs anyway, counted as a deadline miss, so the watchdog and the
+    /// failsafe act as under the timer. `run.rates.<node>_hz` does not apply to these loops.
+    Triggered,
+}
+
+impl Schedule {
+    /// The code in [`crate::ipc::samples::LoopHealth::schedule`].
+    ///
+    /// ```
+    /// use valhil_core::config::Schedule;
+    /// assert_eq!(Schedule::from_code(Schedule::Triggered.code()), Some(Schedule::Triggered));
+    /// ```
+    pub fn code(self) -> u8 {
+        match self {
+            Self::Timer => 0,
+            Self::Triggered => 1,
+        }
+    }
+
+    /// The schedule of a code, `None` for an unknown one.
+    pub fn from_code(code: u8) -> Option<Self> {
+        match code {
+            0 => Some(Self::Timer),
+            1 => Some(Self::Triggered),
+            _ => None,
+        }
+    }
+
+    /// The name in the config file (`timer`, `triggered`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Timer => "timer",
+            Self::Triggered => "triggered",
+        }
+    }
+}
+
 /// What a supervisor does when a node dies.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -226,6 +275,12 @@ pub struct RunConfig {
     /// `[[faults]]` and `valhil inject` act. `false`: the plant's frames go straight to the
     /// bus, and faults are refused.
     pub fault_injection: bool,
+    /// How the sensors, control and actuators loops are scheduled: `timer` or `triggered`
+    /// (see [`Schedule`]).
+    pub schedule: Schedule,
+    /// A triggered loop (`schedule = "triggered"`) runs at the latest this long after its last
+    /// tick, trigger or not, and counts the tick a deadline miss (s).
+    pub trigger_timeout_s: f64,
     /// Loop rates.
     pub rates: RatesConfig,
     /// Tic boards.
@@ -262,6 +317,8 @@ impl Default for RunConfig {
             candump: true,
             journal: false,
             fault_injection: true,
+            schedule: Schedule::Timer,
+            trigger_timeout_s: 0.02,
             rates: RatesConfig::default(),
             tic: TicConfig::default(),
             esc: valhil_drivers::esc::EscDriverConfig::default(),
@@ -342,6 +399,18 @@ impl RunConfig {
             return bad(
                 "watchdog_timeout_s",
                 format!("must be finite and > 0, got {}", self.watchdog_timeout_s),
+            );
+        }
+        if !(self.trigger_timeout_s.is_finite()
+            && self.trigger_timeout_s >= 1e-4
+            && self.trigger_timeout_s <= 1.0)
+        {
+            return bad(
+                "trigger_timeout_s",
+                format!(
+                    "must be within 0.0001..=1 s (a triggered loop ticks at least this often), got {}",
+                    self.trigger_timeout_s
+                ),
             );
         }
         for (k, v) in self.rates.per_node() {

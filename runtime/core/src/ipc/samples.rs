@@ -355,6 +355,9 @@ pub struct ActuatorCommand {
     /// The token of `incarnation` (see [`crate::supervision`]); the actuators of a supervised
     /// run refuse a command whose token does not match.
     pub incarnation_token: u64,
+    /// The [`StateEstimate::source_timestamp_ns`] of the state this command was computed
+    /// from: the bus stamp of the sensor frame at the start of the chain (0: unknown).
+    pub source_timestamp_ns: u64,
 }
 impl_sample!(ActuatorCommand, Command);
 
@@ -449,8 +452,38 @@ pub struct ActuatorFeedback {
     pub failsafe_count: u32,
     /// Commands refused since the node started: not from the control node `valhil run` started.
     pub foreign_commands: u64,
+    /// When this tick's ESC command frame left the actuators' bus participant
+    /// ([`valhil_drivers::can::CanBus::last_send_ns`], `CLOCK_MONOTONIC` ns); 0 when the tick
+    /// sent none (the driver's rate limit deferred it) or the bus cannot tell.
+    pub esc_command_sent_ns: u64,
+    /// The [`ActuatorCommand::source_timestamp_ns`] of the command that frame carried: the
+    /// sensor frame it goes back to. 0 when no command passed (disarmed, failsafe) or its
+    /// source is unknown. `esc_command_sent_ns - esc_command_source_ns` is the end-to-end
+    /// latency, sensor frame sent to ESC command frame sent.
+    pub esc_command_source_ns: u64,
+    /// The [`ActuatorCommand::sequence`] of that command (0: none).
+    pub esc_command_sequence: u64,
 }
 impl_sample!(ActuatorFeedback, Feedback);
+
+impl ActuatorFeedback {
+    /// The end-to-end latency of this tick's ESC command: sensor frame sent to ESC command
+    /// frame sent (ns), when the tick sent one that goes back to a known sensor frame.
+    ///
+    /// ```
+    /// use valhil_core::ipc::samples::ActuatorFeedback;
+    /// let f = ActuatorFeedback { esc_command_sent_ns: 5_000, esc_command_source_ns: 1_000,
+    ///                            ..ActuatorFeedback::default() };
+    /// assert_eq!(f.end_to_end_ns(), Some(4_000));
+    /// assert_eq!(ActuatorFeedback::default().end_to_end_ns(), None);
+    /// ```
+    pub fn end_to_end_ns(&self) -> Option<u64> {
+        (self.esc_command_sent_ns != 0
+            && self.esc_command_source_ns != 0
+            && self.esc_command_sent_ns >= self.esc_command_source_ns)
+            .then(|| self.esc_command_sent_ns - self.esc_command_source_ns)
+    }
+}
 
 /// Order statistics of a duration over one health window (ns). Signed so that jitter can show
 /// a loop waking early.
@@ -477,11 +510,12 @@ pub struct LoopHealth {
     pub timestamp_ns: u64,
     /// Producer sequence number.
     pub sequence: u64,
-    /// Nominal period (ns).
+    /// Nominal period (ns); for a triggered loop, its trigger timeout.
     pub period_ns: u64,
     /// Ticks per second actually achieved.
     pub measured_rate_hz: f64,
-    /// Wake-up lateness against the schedule.
+    /// Wake-up lateness against the schedule; for a triggered loop, trigger-to-start latency
+    /// (the tick's start minus the stamp of the input that triggered it).
     pub jitter: DurationStats,
     /// Execution time of one tick.
     pub exec: DurationStats,
@@ -503,6 +537,8 @@ pub struct LoopHealth {
     pub rt_priority: i32,
     /// The CPUs it may run on (`sched_getaffinity`): bit i set for CPU i, CPUs 0..=63.
     pub rt_affinity_mask: u64,
+    /// How the loop is scheduled ([`crate::config::Schedule::code`]: 0 timer, 1 triggered).
+    pub schedule: u8,
 }
 impl_sample!(LoopHealth, Health);
 

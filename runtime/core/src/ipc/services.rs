@@ -90,12 +90,17 @@ use std::mem::MaybeUninit;
 use std::path::PathBuf;
 use std::sync::Once;
 
+use std::time::Duration;
+
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use serde::Serialize;
 use valhil_drivers::sequence::SequenceTable;
@@ -123,6 +128,9 @@ pub const MAX_SUBSCRIBERS: usize = 8;
 pub const MAX_NODES: usize = 32;
 /// Publishers of the `events` stream.
 pub const MAX_EVENT_PUBLISHERS: usize = 16;
+/// Wakers (notifiers) and waiters (listeners) of one stream's wake-up event service: a
+/// producer and a consumer, each with room for incarnations that died and await cleanup.
+pub const MAX_WAKE_PORTS: usize = 8;
 /// History of the `events` stream.
 pub const EVENT_HISTORY: usize = 32;
 /// History of the other streams.
@@ -568,6 +576,78 @@ impl ServiceSet {
         })
     }
 
+    fn open_wake(&self, stream: Stream) -> Result<(String, EventFactory<Flavour>), ServiceError> {
+        let service = self.service_name(stream);
+        let err = |what: String| ServiceError::Service {
+            service: service.clone(),
+            what,
+        };
+        let name =
+            ServiceName::new(&service).map_err(|e| err(format!("invalid service name: {e:?}")))?;
+        let factory = self
+            .node()
+            .service_builder(&name)
+            .event()
+            .max_notifiers(MAX_WAKE_PORTS)
+            .max_listeners(MAX_WAKE_PORTS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| err(format!("opening the wake-up event service: {e}")))?;
+        Ok((service, factory))
+    }
+
+    /// A waker of `stream`'s wake-up event service (an iceoryx2 event service of the same name
+    /// as the stream): its producer calls [`StreamWaker::wake`] after each publish, which ends
+    /// the wait of every [`StreamWaiter`] of the stream (a triggered loop, `run.schedule =
+    /// "triggered"`). With nobody waiting, a wake costs a look at the listener list.
+    ///
+    /// ```
+    /// # fn main() -> Result<(), valhil_core::ipc::services::ServiceError> {
+    /// use std::time::Duration;
+    /// use valhil_core::ipc::services::{ServiceSet, Stream};
+    /// # let prefix = format!("docw{}", std::process::id());
+    /// let set = ServiceSet::builder().prefix(&prefix).build()?;
+    /// let waiter = set.waiter(Stream::State)?;
+    /// let waker = set.waker(Stream::State)?;
+    /// assert!(!waiter.wait(Duration::from_millis(1))?); // nothing yet: timed out
+    /// waker.wake()?;
+    /// assert!(waiter.wait(Duration::from_secs(5))?);
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub fn waker(&self, stream: Stream) -> Result<StreamWaker, ServiceError> {
+        let (service, factory) = self.open_wake(stream)?;
+        let notifier = factory
+            .notifier_builder()
+            .create()
+            .map_err(|e| ServiceError::Service {
+                service: service.clone(),
+                what: format!("creating the notifier: {e}"),
+            })?;
+        Ok(StreamWaker {
+            notifier,
+            _factory: factory,
+            service,
+        })
+    }
+
+    /// A waiter on `stream`'s wake-up event service (see [`ServiceSet::waker`]).
+    pub fn waiter(&self, stream: Stream) -> Result<StreamWaiter, ServiceError> {
+        let (service, factory) = self.open_wake(stream)?;
+        let listener = factory
+            .listener_builder()
+            .create()
+            .map_err(|e| ServiceError::Service {
+                service: service.clone(),
+                what: format!("creating the listener: {e}"),
+            })?;
+        Ok(StreamWaiter {
+            listener,
+            _factory: factory,
+            service,
+        })
+    }
+
     /// The run's files in `/dev/shm` and `/tmp/iceoryx2` (see [`resource_files`]).
     pub fn resource_files(&self) -> Vec<PathBuf> {
         super::clean::domain_files(&self.prefix, &self.config)
@@ -650,6 +730,62 @@ impl<T: Sample> SamplePublisher<T> {
                 service: self.service.clone(),
                 what: format!("updating connections: {e}"),
             })
+    }
+}
+
+/// Wakes the waiters of one stream (see [`ServiceSet::waker`]).
+pub struct StreamWaker {
+    notifier: Notifier<Flavour>,
+    _factory: EventFactory<Flavour>,
+    service: String,
+}
+
+impl fmt::Debug for StreamWaker {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("StreamWaker")
+            .field("service", &self.service)
+            .finish()
+    }
+}
+
+impl StreamWaker {
+    /// Ends the wait of every waiter of the stream; returns how many it reached.
+    pub fn wake(&self) -> Result<usize, ServiceError> {
+        self.notifier.notify().map_err(|e| ServiceError::Service {
+            service: self.service.clone(),
+            what: format!("notifying the waiters: {e}"),
+        })
+    }
+}
+
+/// Waits for a stream's producer to wake it (see [`ServiceSet::waiter`]).
+pub struct StreamWaiter {
+    listener: Listener<Flavour>,
+    _factory: EventFactory<Flavour>,
+    service: String,
+}
+
+impl fmt::Debug for StreamWaiter {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("StreamWaiter")
+            .field("service", &self.service)
+            .finish()
+    }
+}
+
+impl StreamWaiter {
+    /// Blocks (in the iceoryx2 listener: a Unix datagram socket, no polling) until a wake
+    /// arrives or `timeout` passes; true when woken. Every wake pending is taken at once, so
+    /// a burst of wakes ends one wait. A signal ends the wait early (false).
+    pub fn wait(&self, timeout: Duration) -> Result<bool, ServiceError> {
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            Err(ListenerWaitError::InterruptSignal) => Ok(false),
+            Err(e) => Err(ServiceError::Service {
+                service: self.service.clone(),
+                what: format!("waiting for a wake-up: {e}"),
+            }),
+        }
     }
 }
 

@@ -222,6 +222,9 @@ struct_fields!(ActuatorFeedback {
     armed: u8,
     failsafe_count: u32,
     foreign_commands: u64,
+    esc_command_sent_ns: u64,
+    esc_command_source_ns: u64,
+    esc_command_sequence: u64,
 });
 struct_fields!(ActuatorCommand {
     timestamp_ns: u64,
@@ -237,6 +240,7 @@ struct_fields!(ActuatorCommand {
     torque_saturated: [u8; 3],
     incarnation: u64,
     incarnation_token: u64,
+    source_timestamp_ns: u64,
 });
 struct_fields!(SetpointSample {
     timestamp_ns: u64,

@@ -84,7 +84,7 @@ use codec::{Fields, Reader};
 /// The journal's magic bytes.
 pub const MAGIC: [u8; 8] = *b"VALHILJ\0";
 /// The format version this valhil writes and reads.
-pub const FORMAT_VERSION: u16 = 1;
+pub const FORMAT_VERSION: u16 = 2;
 /// Header flag: the writer closed the journal.
 pub const FLAG_CLOSED: u16 = 1;
 /// Header flag: records were dropped because the ring was full.

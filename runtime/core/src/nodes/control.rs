@@ -6,15 +6,21 @@ use nalgebra::Vector3;
 use valhil_controllers::cascade::{FlightController, Setpoint, StateEstimate as CtlState};
 use valhil_controllers::mission::Mission;
 
-use crate::config::{Config, controller_airframe, vehicle_constants};
+use crate::config::{Config, Schedule, controller_airframe, vehicle_constants};
 use crate::ipc::samples::{
     ActuatorCommand, ActuatorFeedback, EventCode, EventLevel, PhaseCode, SetpointSample,
     StateEstimate,
 };
-use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream};
+use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream, StreamWaiter, StreamWaker};
 use crate::journal::{ControlRecord, JournalHeader, JournalWriter};
-use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, STATE_STALE_NS, run_mass_kg};
-use crate::rtloop::Tick;
+use crate::nodes::{
+    EventSink, Node, NodeContext, NodeName, Ports, STATE_STALE_NS, run_mass_kg, schedule_of,
+};
+use crate::rtloop::{Tick, Wake};
+
+/// Bounds of the controller step a triggered control node takes from the time between two
+/// updates (s): a stalled producer does not make one step integrate seconds.
+pub const TRIGGERED_DT_RANGE_S: (f64, f64) = (1e-4, 0.05);
 
 /// Who the control node is to the actuators (see [`crate::supervision`]): the incarnation and
 /// token it stamps into its commands; `(0, 0)` when not started by `valhil run`.
@@ -58,11 +64,18 @@ fn to_ctl_state(s: &StateEstimate) -> CtlState {
 /// [`STATE_STALE_NS`] old is at hand; the mission (and the integrators) start when the
 /// actuators' feedback first reports armed; before that the setpoint holds the estimated
 /// position.
+///
+/// On its timer the controller steps `1 / run.rates.control_hz` each tick. Triggered
+/// (`run.schedule = "triggered"`), it ticks once per new state, at the sensor's rate, and
+/// steps the time since its last update (from the ticks' `wake_ns`, so a replay steps the
+/// same), bounded by [`TRIGGERED_DT_RANGE_S`].
 #[derive(Debug)]
 pub struct ControlNode {
     fc: FlightController,
     mission: Mission,
     dt_s: f64,
+    measured_dt: bool,
+    last_update_ns: Option<u64>,
     identity: ControlIdentity,
     last_state: Option<StateEstimate>,
     armed: bool,
@@ -88,6 +101,8 @@ impl Node for ControlNode {
             fc,
             mission: Mission::new(cfg.mission.clone())?,
             dt_s: 1.0 / cfg.run.rates.control_hz,
+            measured_dt: schedule_of(cfg, NodeName::Control) == Schedule::Triggered,
+            last_update_ns: None,
             identity,
             last_state: None,
             armed: false,
@@ -133,13 +148,20 @@ impl Node for ControlNode {
                 ..Setpoint::default()
             }
         };
-        let out = self.fc.update(&est, &sp, self.dt_s);
+        let dt_s = match (self.measured_dt, self.last_update_ns) {
+            (true, Some(t)) => (now.saturating_sub(t) as f64 * 1e-9)
+                .clamp(TRIGGERED_DT_RANGE_S.0, TRIGGERED_DT_RANGE_S.1),
+            _ => self.dt_s,
+        };
+        self.last_update_ns = Some(now);
+        let out = self.fc.update(&est, &sp, dt_s);
         let sat = &out.mix.saturation;
         let command = ActuatorCommand {
             rotor_speed_rad_s: out.mix.rotor_speed_rad_s,
             arm_m: out.mix.arm_m,
             state_sequence: state.sequence,
             state_timestamp_ns: state.timestamp_ns,
+            source_timestamp_ns: state.source_timestamp_ns,
             armed: u8::from(self.armed),
             motor_saturated: sat.motors.map(u8::from),
             arm_saturated: sat.arms.map(u8::from),
@@ -175,12 +197,19 @@ pub struct ControlPorts {
     setpoint: SamplePublisher<SetpointSample>,
     journal: Option<JournalWriter>,
     last_input: ControlInput,
+    wake: StreamWaker,
+    waiter: Option<StreamWaiter>,
+    pending: Option<StateEstimate>,
 }
 
 impl Ports<ControlNode> for ControlPorts {
     fn read(&mut self) -> ControlInput {
+        let state = match self.pending.take() {
+            Some(s) => Some(s),
+            None => self.state.latest().ok().flatten(),
+        };
         let input = ControlInput {
-            state: self.state.latest().ok().flatten(),
+            state,
             feedback: self.feedback.latest().ok().flatten(),
         };
         self.last_input = input;
@@ -189,9 +218,26 @@ impl Ports<ControlNode> for ControlPorts {
 
     fn write(&mut self, output: &Option<ControlOutput>) {
         if let Some(o) = output {
-            let _ = self.command.publish_stamped(o.command);
+            if self.command.publish_stamped(o.command).is_ok() {
+                let _ = self.wake.wake();
+            }
             let _ = self.setpoint.publish_stamped(o.setpoint);
         }
+    }
+
+    /// Triggered by a new `state` sample: its stamp.
+    fn wait(&mut self, _: &mut ControlNode, timeout: std::time::Duration) -> Result<Wake> {
+        let Some(waiter) = &self.waiter else {
+            anyhow::bail!("the control node's ports were opened without a waiter on `state`");
+        };
+        if !waiter.wait(timeout)? {
+            return Ok(Wake::Nothing);
+        }
+        // The wake may be for a sample a deadline tick has read already: then nothing is new.
+        self.pending = self.state.latest()?;
+        Ok(self
+            .pending
+            .map_or(Wake::Nothing, |s| Wake::Fired(s.timestamp_ns)))
     }
 
     fn after_tick(&mut self, tick: &Tick, output: &Option<ControlOutput>) {
@@ -283,6 +329,12 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
         setpoint: s.publisher::<SetpointSample>(Stream::Setpoint)?,
         journal,
         last_input: ControlInput::default(),
+        wake: s.waker(Stream::Command)?,
+        waiter: match schedule_of(&ctx.cfg, NodeName::Control) {
+            Schedule::Triggered => Some(s.waiter(Stream::State)?),
+            Schedule::Timer => None,
+        },
+        pending: None,
     };
     Ok((node, ports))
 }

@@ -27,6 +27,7 @@ pub mod control;
 pub mod plant;
 pub mod sensors;
 
+use std::cell::RefCell;
 use std::ops::ControlFlow;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -35,10 +36,10 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use valhil_drivers::can::{BusOptions, CanBus, open_bus};
 
-use crate::config::Config;
+use crate::config::{Config, Schedule};
 use crate::ipc::samples::{self, Event, EventCode, EventLevel, LoopHealth, NodeId};
 use crate::ipc::services::{ServiceSet, Stream};
-use crate::rtloop::{FixedRateLoop, KernelRt, MissPolicy, RtConfig, Tick};
+use crate::rtloop::{FixedRateLoop, KernelRt, MissPolicy, RtConfig, Tick, TriggeredLoop, Wake};
 
 /// Which node a process runs. The variants are in the order of [`NODES`] (a test checks it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
@@ -287,6 +288,27 @@ pub trait Ports<N: Node> {
     fn close(&mut self, events: &mut dyn EventSink) {
         let _ = events;
     }
+    /// Under `run.schedule = "triggered"`: blocks at most `timeout` for the node's trigger
+    /// (a new sample of its input stream, or, for the sensors, a sensor transfer on its bus,
+    /// which is why the node is passed too). [`Wake::Fired`] carries the stamp of the input
+    /// that fired it, which the next [`Ports::read`] returns; [`Wake::Nothing`] when the wait
+    /// timed out or woke for something else. Default: the node cannot be triggered.
+    fn wait(&mut self, node: &mut N, timeout: Duration) -> Result<Wake> {
+        let _ = (node, timeout);
+        anyhow::bail!(
+            "the {} node cannot be triggered (config key run.schedule)",
+            N::NAME.name()
+        )
+    }
+}
+
+/// The schedule `node` runs on under `cfg`: `run.schedule` for the sensors, control and
+/// actuators; always the timer for the plant, which stands in for the hardware.
+pub fn schedule_of(cfg: &Config, node: NodeName) -> Schedule {
+    match node {
+        NodeName::Plant => Schedule::Timer,
+        _ => cfg.run.schedule,
+    }
 }
 
 /// What every node process needs: the config, the services and a stop flag.
@@ -352,6 +374,7 @@ impl NodeContext {
                 .publisher::<LoopHealth>(Stream::Health(node))?,
             node,
             rt: self.rt.clone(),
+            schedule: schedule_of(&self.cfg, self.name).code(),
         })
     }
 
@@ -376,6 +399,16 @@ impl NodeContext {
             .stop_flag(self.stop.clone())
             .build()?)
     }
+
+    fn triggered_loop(&self) -> Result<TriggeredLoop> {
+        let timeout = Duration::try_from_secs_f64(self.cfg.run.trigger_timeout_s)
+            .context("config key run.trigger_timeout_s")?;
+        Ok(TriggeredLoop::builder()
+            .timeout(timeout)
+            .health_interval(Duration::from_millis(500))
+            .stop_flag(self.stop.clone())
+            .build()?)
+    }
 }
 
 impl EventSink for NodeContext {
@@ -389,6 +422,7 @@ struct HealthPublisher {
     publisher: crate::ipc::services::SamplePublisher<LoopHealth>,
     node: NodeId,
     rt: Option<KernelRt>,
+    schedule: u8,
 }
 
 impl HealthPublisher {
@@ -416,6 +450,7 @@ impl HealthPublisher {
             rt_policy: self.rt.as_ref().map_or(-1, |r| r.policy),
             rt_priority: self.rt.as_ref().map_or(0, |r| r.priority),
             rt_affinity_mask: self.rt.as_ref().map_or(0, KernelRt::affinity_mask),
+            schedule: self.schedule,
             ..LoopHealth::default()
         };
         let _ = self.publisher.publish_stamped(s);
@@ -466,8 +501,20 @@ where
     r
 }
 
-/// The loop of [`run`], once the node is built.
+/// The loop of [`run`], once the node is built: on the node's timer, or triggered by its
+/// input ([`schedule_of`]).
 fn drive<N: Node, P: Ports<N>>(ctx: &mut NodeContext, node: &mut N, ports: &mut P) -> Result<()> {
+    match schedule_of(&ctx.cfg, N::NAME) {
+        Schedule::Timer => drive_timer(ctx, node, ports),
+        Schedule::Triggered => drive_triggered(ctx, node, ports),
+    }
+}
+
+fn drive_timer<N: Node, P: Ports<N>>(
+    ctx: &mut NodeContext,
+    node: &mut N,
+    ports: &mut P,
+) -> Result<()> {
     let mut lp = ctx.fixed_loop(ctx.cfg.run.rates.hz(N::NAME))?;
     let mut hp = ctx.health_publisher()?;
     node.start(samples::now_ns(), ctx)?;
@@ -489,6 +536,62 @@ fn drive<N: Node, P: Ports<N>>(ctx: &mut NodeContext, node: &mut N, ports: &mut 
         },
         |h| hp.publish(h),
     );
+    let stopped = node.stop(samples::now_ns(), ctx);
+    ports.close(ctx);
+    if let Some(e) = error {
+        return Err(e);
+    }
+    looped?;
+    stopped
+}
+
+fn drive_triggered<N: Node, P: Ports<N>>(
+    ctx: &mut NodeContext,
+    node: &mut N,
+    ports: &mut P,
+) -> Result<()> {
+    let mut lp = ctx.triggered_loop()?;
+    let mut hp = ctx.health_publisher()?;
+    node.start(samples::now_ns(), ctx)?;
+    // The wait and the tick both reach the node and its ports, one after the other.
+    let shared = RefCell::new((node, ports, None::<anyhow::Error>));
+    let looped = lp.run_with_health(
+        |timeout| {
+            let mut g = shared.borrow_mut();
+            let (node, ports, error) = &mut *g;
+            if error.is_some() {
+                return Wake::Fired(0);
+            }
+            match ports.wait(node, timeout) {
+                Ok(w) => w,
+                Err(e) => {
+                    *error = Some(e);
+                    Wake::Fired(0)
+                }
+            }
+        },
+        |tick| {
+            let mut g = shared.borrow_mut();
+            let (node, ports, error) = &mut *g;
+            if error.is_some() {
+                return ControlFlow::Break(());
+            }
+            let input = ports.read();
+            match node.tick(tick, input, ctx) {
+                Ok(out) => {
+                    ports.write(&out);
+                    ports.after_tick(tick, &out);
+                    ControlFlow::Continue(())
+                }
+                Err(e) => {
+                    *error = Some(e);
+                    ControlFlow::Break(())
+                }
+            }
+        },
+        |h| hp.publish(h),
+    );
+    let (node, ports, error) = shared.into_inner();
     let stopped = node.stop(samples::now_ns(), ctx);
     ports.close(ctx);
     if let Some(e) = error {

@@ -1,21 +1,49 @@
 //! The sensors node: decodes the AHRS and GNSS frames on the bus into a state estimate.
+//!
+//! Each estimate carries, as `source_timestamp_ns`, the bus stamp of the frame that completed
+//! the AHRS solution it holds (the sender's send time on the `shm` bus, the moment the frame
+//! was read from the socket on SocketCAN): where the end-to-end latency of a run starts.
+//!
+//! On its timer (`run.schedule = "timer"`) the node publishes an estimate at every tick at
+//! which the sources are fresh, new or not. Triggered, it waits on the bus for the next AHRS
+//! solution ([`SensorsNode::wait_for_ahrs`]) and publishes once per new solution.
+
+use std::time::Duration;
 
 use anyhow::Result;
 use valhil_drivers::can::CanBus;
 use valhil_drivers::sensors::SensorReader;
 
-use crate::config::Config;
+use crate::config::{Config, Schedule};
 use crate::ipc::samples::StateEstimate;
-use crate::ipc::services::{SamplePublisher, Stream};
-use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, ProcessBus};
-use crate::rtloop::Tick;
+use crate::ipc::services::{SamplePublisher, Stream, StreamWaker};
+use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, ProcessBus, schedule_of};
+use crate::rtloop::{Tick, Wake};
 
-/// Bus frames in, a state estimate out whenever the sources are fresh.
+/// Bus frames in, a state estimate out whenever the sources are fresh (triggered: whenever a
+/// new AHRS solution arrived and the sources are fresh).
 #[derive(Debug)]
 pub struct SensorsNode<B: CanBus> {
     bus: B,
     reader: SensorReader,
     seq: u64,
+    new_only: bool,
+    published_ahrs: u64,
+}
+
+impl<B: CanBus> SensorsNode<B> {
+    /// Blocks at most `timeout` on the bus for one frame and decodes it: the stamp of that
+    /// frame when it completed a new AHRS solution (the trigger of a triggered sensors loop),
+    /// `None` otherwise (a timeout, or any other frame: the caller waits again).
+    pub fn wait_for_ahrs(&mut self, timeout: Duration) -> Result<Option<u64>> {
+        let Some(f) = self.bus.recv_timestamped(timeout)? else {
+            return Ok(None);
+        };
+        let before = self.reader.counters().ahrs_accepted;
+        self.reader
+            .handle_frame_at(&f.frame, f.timestamp_ns, f.timestamp_ns);
+        Ok((self.reader.counters().ahrs_accepted > before).then_some(f.timestamp_ns))
+    }
 }
 
 impl<B: CanBus> Node for SensorsNode<B> {
@@ -31,6 +59,8 @@ impl<B: CanBus> Node for SensorsNode<B> {
             bus,
             reader: SensorReader::new(cfg.run.sensor_reader.clone())?,
             seq: 0,
+            new_only: schedule_of(cfg, NodeName::Sensors) == Schedule::Triggered,
+            published_ahrs: 0,
         })
     }
 
@@ -40,6 +70,11 @@ impl<B: CanBus> Node for SensorsNode<B> {
         if !self.reader.is_fresh(now) {
             return Ok(None);
         }
+        let ahrs = self.reader.counters().ahrs_accepted;
+        if self.new_only && ahrs == self.published_ahrs {
+            return Ok(None);
+        }
+        self.published_ahrs = ahrs;
         let e = self.reader.estimate();
         self.seq += 1;
         Ok(Some(StateEstimate {
@@ -47,25 +82,34 @@ impl<B: CanBus> Node for SensorsNode<B> {
             velocity_m_s: e.velocity_m_s,
             attitude_rad: e.euler_rad,
             rates_rad_s: e.euler_rate_rad_s,
-            source_timestamp_ns: e.ahrs.map_or(0, |a| a.received_ns),
+            source_timestamp_ns: e.ahrs.map_or(0, |a| a.frame_ns),
             source_sequence: self.seq,
             ..StateEstimate::default()
         }))
     }
 }
 
-/// The sensors node's streams: it publishes `state`.
+/// The sensors node's streams: it publishes `state` and wakes the loops it triggers.
 pub struct SensorsPorts {
     state: SamplePublisher<StateEstimate>,
+    wake: StreamWaker,
 }
 
 impl<B: CanBus> Ports<SensorsNode<B>> for SensorsPorts {
     fn read(&mut self) {}
 
     fn write(&mut self, output: &Option<StateEstimate>) {
-        if let Some(s) = output {
-            let _ = self.state.publish_stamped(*s);
+        if let Some(s) = output
+            && self.state.publish_stamped(*s).is_ok()
+        {
+            let _ = self.wake.wake();
         }
+    }
+
+    fn wait(&mut self, node: &mut SensorsNode<B>, timeout: Duration) -> Result<Wake> {
+        Ok(node
+            .wait_for_ahrs(timeout)?
+            .map_or(Wake::Nothing, Wake::Fired))
     }
 }
 
@@ -73,5 +117,6 @@ impl<B: CanBus> Ports<SensorsNode<B>> for SensorsPorts {
 pub fn open(ctx: &mut NodeContext) -> Result<(SensorsNode<ProcessBus>, SensorsPorts)> {
     let node = SensorsNode::new(&ctx.cfg, ctx.bus()?)?;
     let state = ctx.services.publisher::<StateEstimate>(Stream::State)?;
-    Ok((node, SensorsPorts { state }))
+    let wake = ctx.services.waker(Stream::State)?;
+    Ok((node, SensorsPorts { state, wake }))
 }

@@ -9,6 +9,8 @@
 //!   hands out a [`LoopHealth`] every health interval (1 s by default), to publish as a sample.
 //! - The loop core is generic over [`Clock`]; [`MonotonicClock`] is the real one, and tests
 //!   drive the schedule with a fake clock.
+//! - [`TriggeredLoop`] is the other schedule: a tick when the input arrives, with a deadline
+//!   (`run.schedule = "triggered"`).
 //!
 //! A tick *misses its deadline* when its closure ends after the next tick's deadline; what
 //! happens then is the [`MissPolicy`]. Statistics are kept in rings allocated at build time:
@@ -34,6 +36,7 @@
 mod clock;
 mod rt;
 mod stats;
+mod triggered;
 
 use std::ops::ControlFlow;
 use std::sync::Arc;
@@ -50,6 +53,7 @@ pub use rt::{
     current_affinity, current_scheduler, current_timer_slack_ns, sched_policy_name,
 };
 pub use stats::{LoopHealth, LoopStats};
+pub use triggered::{TriggeredLoop, TriggeredLoopBuilder, Wake};
 
 /// What the loop does when a tick's execution ends after the next tick's deadline.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

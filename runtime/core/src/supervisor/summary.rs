@@ -59,9 +59,55 @@ pub struct LoopSummary {
     pub jitter_p99_us: f64,
     /// Ticks run.
     pub ticks: u64,
+    /// `timer` or `triggered` (`run.schedule`; the plant is always on its timer). For a
+    /// triggered loop `jitter_p99_us` is its trigger-to-start latency and `misses` its ticks
+    /// on the deadline (no trigger within `run.trigger_timeout_s`).
+    #[serde(default = "timer_name")]
+    pub schedule: String,
     /// The loop thread's real-time setup as the kernel reported it to the node
     /// (`[run.realtime.<node>]` applied); `None` when the node did not say.
     pub realtime: Option<RealtimeSummary>,
+}
+
+fn timer_name() -> String {
+    "timer".into()
+}
+
+/// Order statistics of a latency over a run (µs).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, Default, PartialEq)]
+pub struct LatencyFigures {
+    /// Median (µs).
+    pub median_us: f64,
+    /// 99th percentile (µs, nearest rank).
+    pub p99_us: f64,
+    /// Largest (µs).
+    pub max_us: f64,
+    /// Measurements the figures are of.
+    pub samples: u64,
+}
+
+impl LatencyFigures {
+    /// The figures of `ns` (nanoseconds, any order); all zero when it is empty.
+    ///
+    /// ```
+    /// use valhil_core::supervisor::LatencyFigures;
+    /// let f = LatencyFigures::of(&[3_000, 1_000, 2_000]);
+    /// assert_eq!((f.median_us, f.max_us, f.samples), (2.0, 3.0, 3));
+    /// ```
+    pub fn of(ns: &[u64]) -> Self {
+        if ns.is_empty() {
+            return Self::default();
+        }
+        let mut v = ns.to_vec();
+        v.sort_unstable();
+        let at = |q: f64| crate::stats::nearest_rank(&v, q).unwrap_or(0) as f64 / 1000.0;
+        Self {
+            median_us: at(0.5),
+            p99_us: at(0.99),
+            max_us: v[v.len() - 1] as f64 / 1000.0,
+            samples: v.len() as u64,
+        }
+    }
 }
 
 impl LoopSummary {
@@ -84,6 +130,10 @@ impl LoopSummary {
             misses: h.deadline_misses,
             jitter_p99_us: h.jitter.p99_ns as f64 / 1000.0,
             ticks: h.ticks,
+            schedule: crate::config::Schedule::from_code(h.schedule).map_or_else(
+                || format!("schedule_{}", h.schedule),
+                |s| s.name().to_string(),
+            ),
             realtime: (h.rt_policy >= 0).then(|| RealtimeSummary {
                 policy: crate::rtloop::sched_policy_name(h.rt_policy).to_string(),
                 priority: h.rt_priority,
@@ -179,6 +229,14 @@ pub struct RunSummary {
     /// End-to-end latency from state sample to command (median, µs).
     #[serde(deserialize_with = "f64_or_nan")]
     pub state_to_command_median_us: f64,
+    /// State sample to command: median, p99, max (µs).
+    #[serde(default)]
+    pub state_to_command: LatencyFigures,
+    /// The whole path, sensor frame sent to ESC command frame sent (µs): once per sensor
+    /// frame, at the first ESC command that carries a command computed from it (later frames
+    /// that repeat it, as on the timer schedule, count not).
+    #[serde(default)]
+    pub sensor_to_esc: LatencyFigures,
     /// The run folder (config, logs).
     pub run_dir: PathBuf,
     /// The journals the run's nodes wrote (`run.journal`; only the control node's so far),
@@ -356,6 +414,11 @@ impl RunSummary {
             self.state_to_command_median_us,
             self.lost_samples
         );
+        let (l, c) = (&self.sensor_to_esc, &self.state_to_command);
+        s += &format!(
+            "  latency: sensor frame to ESC command median {:.0} us, p99 {:.0} us, max {:.0} us ({} sensor frames); state to command median {:.0} us, p99 {:.0} us\n",
+            l.median_us, l.p99_us, l.max_us, l.samples, c.median_us, c.p99_us
+        );
         if self.node_stalls > 0 || self.foreign_commands > 0 {
             s += &format!(
                 "  node stalls: {}, foreign commands refused: {}\n",
@@ -367,10 +430,15 @@ impl RunSummary {
         for n in names {
             let l = &self.loops[n];
             s += &format!(
-                "  {:<10} {:8.1} Hz  misses {:6}  jitter p99 {:8.1} us  ticks {}{}\n",
+                "  {:<10} {:8.1} Hz  misses {:6}  {} p99 {:8.1} us  ticks {}{}\n",
                 n,
                 l.rate_hz,
                 l.misses,
+                if l.schedule == "triggered" {
+                    "trigger latency"
+                } else {
+                    "jitter"
+                },
                 l.jitter_p99_us,
                 l.ticks,
                 l.realtime.as_ref().map_or(String::new(), |r| format!(
@@ -452,6 +520,8 @@ pub struct FlightTally {
     failsafes: u32,
     foreign_commands: u64,
     latencies_ns: Vec<u64>,
+    sensor_to_esc_ns: Vec<u64>,
+    last_source_ns: u64,
     min_after_reach_m: Option<f64>,
 }
 
@@ -473,6 +543,8 @@ impl FlightTally {
             failsafes: 0,
             foreign_commands: 0,
             latencies_ns: Vec::new(),
+            sensor_to_esc_ns: Vec::new(),
+            last_source_ns: 0,
             min_after_reach_m: None,
         }
     }
@@ -518,10 +590,23 @@ impl FlightTally {
         self.last_truth = Some(*t);
     }
 
-    /// The actuators' feedback: their failsafe and foreign-command counts (running totals).
+    /// The actuators' feedback: their failsafe and foreign-command counts (running totals),
+    /// and the end-to-end latency of the ESC command the tick sent, once per sensor frame.
     pub fn feedback(&mut self, f: &ActuatorFeedback) {
         self.failsafes = self.failsafes.max(f.failsafe_count);
         self.foreign_commands = self.foreign_commands.max(f.foreign_commands);
+        if let Some(ns) = f.end_to_end_ns()
+            && f.esc_command_source_ns != self.last_source_ns
+            && self.sensor_to_esc_ns.len() < Self::MAX_LATENCIES
+        {
+            self.last_source_ns = f.esc_command_source_ns;
+            self.sensor_to_esc_ns.push(ns);
+        }
+    }
+
+    /// Sensor frame to ESC command frame, so far.
+    pub fn sensor_to_esc(&self) -> LatencyFigures {
+        LatencyFigures::of(&self.sensor_to_esc_ns)
     }
 
     /// The plant has crashed.
@@ -583,6 +668,8 @@ impl FlightTally {
         summary.failsafes = self.failsafes;
         summary.foreign_commands = self.foreign_commands;
         summary.state_to_command_median_us = self.state_to_command_median_us();
+        summary.state_to_command = LatencyFigures::of(&self.latencies_ns);
+        summary.sensor_to_esc = self.sensor_to_esc();
         summary.criteria = *criteria;
     }
 }
@@ -712,6 +799,7 @@ mod tests {
                 misses: 3,
                 jitter_p99_us: 41.25,
                 ticks: 12_000,
+                schedule: "triggered".into(),
                 realtime: Some(RealtimeSummary {
                     policy: "SCHED_FIFO".into(),
                     priority: 80,
@@ -750,6 +838,18 @@ mod tests {
             candump_lost_lines: 0,
             lost_samples: 0,
             state_to_command_median_us: 180.0,
+            state_to_command: LatencyFigures {
+                median_us: 180.0,
+                p99_us: 410.0,
+                max_us: 900.0,
+                samples: 60_000,
+            },
+            sensor_to_esc: LatencyFigures {
+                median_us: 95.0,
+                p99_us: 240.0,
+                max_us: 1_300.0,
+                samples: 12_000,
+            },
             run_dir: "/tmp/run".into(),
             journals: Vec::new(),
             rrd: Some("/tmp/x.rrd".into()),
@@ -885,6 +985,8 @@ mod tests {
             "candump_lost_lines",
             "lost_samples",
             "state_to_command_median_us",
+            "state_to_command",
+            "sensor_to_esc",
             "run_dir",
             "journals",
             "rrd",
@@ -909,7 +1011,14 @@ mod tests {
         lk.sort_unstable();
         assert_eq!(
             lk,
-            ["jitter_p99_us", "misses", "rate_hz", "realtime", "ticks"]
+            [
+                "jitter_p99_us",
+                "misses",
+                "rate_hz",
+                "realtime",
+                "schedule",
+                "ticks"
+            ]
         );
         assert_eq!(v["rrd_status"], "partial");
         assert_eq!(v["airframe"], "val");

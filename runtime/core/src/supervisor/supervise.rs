@@ -804,6 +804,8 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         candump_lost_lines: can.log_errors,
         lost_samples: lost,
         state_to_command_median_us: 0.0,
+        state_to_command: Default::default(),
+        sensor_to_esc: Default::default(),
         journals: journals_in(&run_dir),
         run_dir,
         rrd,

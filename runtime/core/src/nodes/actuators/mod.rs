@@ -11,16 +11,17 @@ use valhil_drivers::esc::EscDriver;
 use valhil_plant::params::Airframe;
 
 use crate::config::Config;
+use crate::config::Schedule;
 use crate::ipc::samples::{
     ActuatorCommand, ActuatorFeedback, EventCode, EventLevel, FailsafeBit, OperatorCode,
     OperatorCommand, StateEstimate,
 };
-use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream};
+use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream, StreamWaiter};
 use crate::nodes::{
     EventSink, Node, NodeContext, NodeName, Ports, ProcessBus, STATE_STALE_NS,
-    max_liftable_mass_kg, run_mass_kg,
+    max_liftable_mass_kg, run_mass_kg, schedule_of,
 };
-use crate::rtloop::Tick;
+use crate::rtloop::{Tick, Wake};
 use crate::supervision::CommandGuard;
 use safety::{FailsafeReason, PreArm, Safety, SafetyEvent, SafetyState, pre_arm_check};
 use tic::{TIC_FAILURES_FOR_FAULT, TicLink, TicThread};
@@ -72,6 +73,9 @@ pub struct ActuatorsNode<B: CanBus, T: TicLink> {
     last_refusal: Option<u32>,
     last_state: Option<StateEstimate>,
     last_foreign_report_ns: Option<u64>,
+    /// The source stamp and sequence of a command the ESC driver's rate limit deferred, which
+    /// its next tick sends.
+    deferred: Option<(u64, u64)>,
 }
 
 impl<B: CanBus, T: TicLink> ActuatorsNode<B, T> {
@@ -112,6 +116,7 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
             last_refusal: None,
             last_state: None,
             last_foreign_report_ns: None,
+            deferred: None,
         })
     }
 
@@ -148,7 +153,13 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
         if let Some(s) = input.state {
             self.last_state = Some(s);
         }
-        self.esc.tick(now)?;
+        let esc_tick = self.esc.tick(now)?;
+        // A command the rate limit held back went out just now: its send time and source.
+        let pending_sent = esc_tick
+            .command_sent
+            .then(|| self.esc.bus().last_send_ns())
+            .flatten()
+            .map(|t| (t, self.deferred.take()));
         let esc_health = self.esc.esc_health(now);
         if now.saturating_sub(self.start_ns) > ESC_GRACE_NS {
             for (m, h) in esc_health.iter().enumerate() {
@@ -227,7 +238,7 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
             (c.rotor_speed_rad_s, c.arm_m)
         });
         let out = self.safety.output(now, &w, &l);
-        self.esc.set_speeds(out.rotor_speed_rad_s, now)?;
+        let sent = self.esc.set_speeds(out.rotor_speed_rad_s, now)?;
         self.tics.set_targets_m(out.arm_m);
         for ev in self.safety.take_events() {
             let (level, code, text) = match ev {
@@ -253,6 +264,26 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
             foreign_commands: self.guard.refused(),
             ..ActuatorFeedback::default()
         };
+        // Where the end-to-end latency ends: the ESC command frame this tick sent (or, if the
+        // driver's rate limit deferred it, the one held back from the last tick that its tick
+        // sent), with the sensor frame the command it carries goes back to.
+        let source = current
+            .filter(|_| out.armed)
+            .map(|c| (c.source_timestamp_ns, c.sequence));
+        let reported = if sent {
+            self.deferred = None;
+            self.esc.bus().last_send_ns().map(|t| (t, source))
+        } else {
+            self.deferred = source;
+            pending_sent
+        };
+        if let Some((sent_ns, source)) = reported {
+            fb.esc_command_sent_ns = sent_ns;
+            if let Some((source_ns, sequence)) = source {
+                fb.esc_command_source_ns = source_ns;
+                fb.esc_command_sequence = sequence;
+            }
+        }
         for m in 0..4 {
             if let Some(t) = &statuses[m] {
                 fb.rotor_speed_rad_s[m] = t.speed_rad_s();
@@ -295,13 +326,18 @@ pub struct ActuatorsPorts {
     operator: SampleSubscriber<OperatorCommand>,
     state: SampleSubscriber<StateEstimate>,
     feedback: SamplePublisher<ActuatorFeedback>,
+    waiter: Option<StreamWaiter>,
+    pending: Option<ActuatorCommand>,
 }
 
 impl<B: CanBus, T: TicLink> Ports<ActuatorsNode<B, T>> for ActuatorsPorts {
     fn read(&mut self) -> ActuatorsInput {
         let mut operator = Vec::new();
         let _ = self.operator.drain(|op| operator.push(*op));
-        let command = self.command.latest().ok().flatten();
+        let command = match self.pending.take() {
+            Some(c) => Some(c),
+            None => self.command.latest().ok().flatten(),
+        };
         ActuatorsInput {
             operator,
             command: command.or(self.command.last().copied()),
@@ -311,6 +347,20 @@ impl<B: CanBus, T: TicLink> Ports<ActuatorsNode<B, T>> for ActuatorsPorts {
 
     fn write(&mut self, output: &ActuatorFeedback) {
         let _ = self.feedback.publish_stamped(*output);
+    }
+
+    /// Triggered by a new `command` sample: its stamp.
+    fn wait(&mut self, _: &mut ActuatorsNode<B, T>, timeout: std::time::Duration) -> Result<Wake> {
+        let Some(waiter) = &self.waiter else {
+            anyhow::bail!("the actuators node's ports were opened without a waiter on `command`");
+        };
+        if !waiter.wait(timeout)? {
+            return Ok(Wake::Nothing);
+        }
+        self.pending = self.command.latest()?;
+        Ok(self
+            .pending
+            .map_or(Wake::Nothing, |c| Wake::Fired(c.timestamp_ns)))
     }
 }
 
@@ -332,6 +382,11 @@ pub fn open(
         operator: s.subscriber::<OperatorCommand>(Stream::Operator)?,
         feedback: s.publisher::<ActuatorFeedback>(Stream::Feedback)?,
         state: s.subscriber::<StateEstimate>(Stream::State)?,
+        waiter: match schedule_of(cfg, NodeName::Actuators) {
+            Schedule::Triggered => Some(s.waiter(Stream::Command)?),
+            Schedule::Timer => None,
+        },
+        pending: None,
     };
     let neutral_m = cfg.plant.arms.nominal_m();
     let guard = CommandGuard::from_env()?;
@@ -571,5 +626,65 @@ mod tests {
         assert_eq!(fb.failsafe_reason, FailsafeBit::CommandStale.code());
         assert_eq!(b.events_with(EventCode::Failsafe), 1);
         assert_eq!(b.escs.commanded_rad_s(b.now()), [0.0; 4]);
+    }
+
+    /// The end of the end-to-end path: each feedback names the ESC command frame its tick
+    /// sent (the bus's send stamp, as the ESCs' participant received it) and the sensor frame
+    /// the command it carried goes back to, unchanged; disarmed, no command passes, so no
+    /// source is named, and a tick whose frame the rate limit deferred reports it at the tick
+    /// that sends it.
+    #[test]
+    fn feedback_names_the_sent_esc_frame_and_the_sensor_frame_behind_it() {
+        let mut b = Bench::new();
+        for _ in 0..40 {
+            let state = b.state();
+            let fb = b.tick(ActuatorsInput {
+                state: Some(state),
+                ..ActuatorsInput::default()
+            });
+            assert_eq!(fb.esc_command_source_ns, 0, "disarmed: no source");
+        }
+        let state = b.state();
+        b.tick(ActuatorsInput {
+            operator: arm(),
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(b.node.safety().state(), SafetyState::Armed);
+        let mut sent = 0;
+        for k in 0..20u64 {
+            let mut c = command(100 + k, b.now());
+            c.source_timestamp_ns = 7_000_000 + k;
+            let fb = b.tick(ActuatorsInput {
+                command: Some(c),
+                ..ActuatorsInput::default()
+            });
+            if fb.esc_command_sent_ns == 0 {
+                continue;
+            }
+            sent += 1;
+            // The frame the ESCs' participant last received carries exactly this stamp.
+            assert_eq!(
+                Some(fb.esc_command_sent_ns),
+                b.node.esc().bus().last_send_ns()
+            );
+            assert!(
+                fb.esc_command_source_ns == c.source_timestamp_ns
+                    || fb.esc_command_source_ns == c.source_timestamp_ns - 1,
+                "the command of this tick or the one deferred from the last: {fb:?}"
+            );
+            assert_eq!(
+                fb.esc_command_sequence,
+                100 + (fb.esc_command_source_ns - 7_000_000)
+            );
+            assert_eq!(
+                fb.end_to_end_ns(),
+                Some(fb.esc_command_sent_ns - fb.esc_command_source_ns)
+            );
+        }
+        assert!(
+            sent >= 10,
+            "the ESC driver sends at 400 Hz: {sent} of 20 ticks"
+        );
     }
 }
