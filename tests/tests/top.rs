@@ -159,10 +159,13 @@ fn top_in_tmux_shows_a_live_run_arms_it_and_sees_it_end() {
     let pid = tmux.pane_pid();
     let t0 = std::time::Instant::now();
 
-    let s = tmux.wait_screen("the control rate and 'disarmed'", |s| {
+    // The nodes start one after the other: wait for the screen that shows them all up.
+    let s = tmux.wait_screen("the control rate, 'disarmed' and every node running", |s| {
         s.lines().next().is_some_and(|l| l.contains("disarmed"))
             && control_rate_hz(s).is_some()
-            && line(s, "control").is_some_and(|l| l.contains("running"))
+            && ["plant", "sensors", "control", "actuators"]
+                .iter()
+                .all(|n| line(s, n).is_some_and(|l| l.contains("running")))
     });
     assert!(
         s.lines().next().unwrap().contains(&prefix),

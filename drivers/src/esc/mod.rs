@@ -358,6 +358,22 @@ impl<B: CanBus> EscDriver<B> {
         Ok(sent)
     }
 
+    /// Drops the pending setpoint, if any (counted in
+    /// [`EscDriverCounters::commands_superseded`]); true when there was one.
+    ///
+    /// For a caller that gives a fresh setpoint at every tick: a setpoint the rate limit
+    /// deferred is stale by the next tick, and if [`tick`](Self::tick) sent it at the start
+    /// of that tick, the tick's own fresh setpoint would find its slot taken and be deferred
+    /// in turn, and so on: every command one tick late. Dropping the stale one before
+    /// [`tick`](Self::tick) lets the fresh one take the slot.
+    pub fn discard_pending(&mut self) -> bool {
+        let had = self.pending.take().is_some();
+        if had {
+            self.counters.commands_superseded += 1;
+        }
+        had
+    }
+
     /// Sends zero to every ESC at once (outside the rate limit) and drops any pending
     /// setpoint.
     pub fn disarm(&mut self, now_ns: u64) -> Result<(), EscError> {

@@ -73,9 +73,6 @@ pub struct ActuatorsNode<B: CanBus, T: TicLink> {
     last_refusal: Option<u32>,
     last_state: Option<StateEstimate>,
     last_foreign_report_ns: Option<u64>,
-    /// The source stamp and sequence of a command the ESC driver's rate limit deferred, which
-    /// its next tick sends.
-    deferred: Option<(u64, u64)>,
 }
 
 impl<B: CanBus, T: TicLink> ActuatorsNode<B, T> {
@@ -116,7 +113,6 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
             last_refusal: None,
             last_state: None,
             last_foreign_report_ns: None,
-            deferred: None,
         })
     }
 
@@ -153,13 +149,11 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
         if let Some(s) = input.state {
             self.last_state = Some(s);
         }
-        let esc_tick = self.esc.tick(now)?;
-        // A command the rate limit held back went out just now: its send time and source.
-        let pending_sent = esc_tick
-            .command_sent
-            .then(|| self.esc.bus().last_send_ns())
-            .flatten()
-            .map(|t| (t, self.deferred.take()));
+        // A setpoint the ESC driver's rate limit deferred at the last tick is stale: this tick
+        // computes a fresh one. Sending the stale one now would take this tick's slot and
+        // defer the fresh one in turn, every command a tick late from then on.
+        self.esc.discard_pending();
+        self.esc.tick(now)?;
         let esc_health = self.esc.esc_health(now);
         if now.saturating_sub(self.start_ns) > ESC_GRACE_NS {
             for (m, h) in esc_health.iter().enumerate() {
@@ -264,24 +258,13 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
             foreign_commands: self.guard.refused(),
             ..ActuatorFeedback::default()
         };
-        // Where the end-to-end latency ends: the ESC command frame this tick sent (or, if the
-        // driver's rate limit deferred it, the one held back from the last tick that its tick
-        // sent), with the sensor frame the command it carries goes back to.
-        let source = current
-            .filter(|_| out.armed)
-            .map(|c| (c.source_timestamp_ns, c.sequence));
-        let reported = if sent {
-            self.deferred = None;
-            self.esc.bus().last_send_ns().map(|t| (t, source))
-        } else {
-            self.deferred = source;
-            pending_sent
-        };
-        if let Some((sent_ns, source)) = reported {
+        // Where the end-to-end latency ends: the ESC command frame this tick sent, with the
+        // sensor frame the command it carries goes back to.
+        if sent && let Some(sent_ns) = self.esc.bus().last_send_ns() {
             fb.esc_command_sent_ns = sent_ns;
-            if let Some((source_ns, sequence)) = source {
-                fb.esc_command_source_ns = source_ns;
-                fb.esc_command_sequence = sequence;
+            if let Some(c) = current.filter(|_| out.armed) {
+                fb.esc_command_source_ns = c.source_timestamp_ns;
+                fb.esc_command_sequence = c.sequence;
             }
         }
         for m in 0..4 {
@@ -629,10 +612,8 @@ mod tests {
     }
 
     /// The end of the end-to-end path: each feedback names the ESC command frame its tick
-    /// sent (the bus's send stamp, as the ESCs' participant received it) and the sensor frame
-    /// the command it carried goes back to, unchanged; disarmed, no command passes, so no
-    /// source is named, and a tick whose frame the rate limit deferred reports it at the tick
-    /// that sends it.
+    /// sent (the bus's send stamp) and the sensor frame the command it carried goes back to,
+    /// unchanged; disarmed, no command passes, so no source is named.
     #[test]
     fn feedback_names_the_sent_esc_frame_and_the_sensor_frame_behind_it() {
         let mut b = Bench::new();
@@ -668,15 +649,8 @@ mod tests {
                 Some(fb.esc_command_sent_ns),
                 b.node.esc().bus().last_send_ns()
             );
-            assert!(
-                fb.esc_command_source_ns == c.source_timestamp_ns
-                    || fb.esc_command_source_ns == c.source_timestamp_ns - 1,
-                "the command of this tick or the one deferred from the last: {fb:?}"
-            );
-            assert_eq!(
-                fb.esc_command_sequence,
-                100 + (fb.esc_command_source_ns - 7_000_000)
-            );
+            assert_eq!(fb.esc_command_source_ns, c.source_timestamp_ns, "{fb:?}");
+            assert_eq!(fb.esc_command_sequence, c.sequence);
             assert_eq!(
                 fb.end_to_end_ns(),
                 Some(fb.esc_command_sent_ns - fb.esc_command_source_ns)
@@ -686,5 +660,60 @@ mod tests {
             sent >= 10,
             "the ESC driver sends at 400 Hz: {sent} of 20 ticks"
         );
+    }
+
+    /// A command the ESC driver's 400 Hz rate limit defers (a tick that came early) is not
+    /// sent at the start of the next tick, where it would take that tick's slot and defer the
+    /// fresh command in turn (a lock: every command one tick late from then on). After one
+    /// early tick, every tick on the 2.5 ms grid sends its own command.
+    #[test]
+    fn a_deferred_command_does_not_lock_every_later_one_a_tick_late() {
+        let mut b = Bench::new();
+        for _ in 0..40 {
+            let state = b.state();
+            b.tick(ActuatorsInput {
+                state: Some(state),
+                ..ActuatorsInput::default()
+            });
+        }
+        let state = b.state();
+        b.tick(ActuatorsInput {
+            operator: arm(),
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        let mut c = command(500, b.now());
+        let on_grid = b.tick(ActuatorsInput {
+            command: Some(c),
+            ..ActuatorsInput::default()
+        });
+        assert_ne!(on_grid.esc_command_sent_ns, 0, "{on_grid:?}");
+        // A tick 1 ms after that one (its slot is 2.5 ms, the slack 0.625 ms): deferred.
+        let at = b.now() - PERIOD + 1_000_000;
+        let early = Tick {
+            index: b.index,
+            seq: b.index,
+            deadline_ns: at,
+            wake_ns: at,
+            skipped: 0,
+            period_ns: PERIOD,
+            start_ns: T0,
+        };
+        let input = ActuatorsInput {
+            command: Some(c),
+            ..ActuatorsInput::default()
+        };
+        let early_fb = b.node.tick(&early, input, &mut b.events).unwrap();
+        assert_eq!(early_fb.esc_command_sent_ns, 0, "deferred: {early_fb:?}");
+        for k in 0..20 {
+            c.sequence = 600 + k;
+            c.source_timestamp_ns = 9_000_000 + k;
+            let fb = b.tick(ActuatorsInput {
+                command: Some(c),
+                ..ActuatorsInput::default()
+            });
+            assert_ne!(fb.esc_command_sent_ns, 0, "tick {k} sent nothing: {fb:?}");
+            assert_eq!(fb.esc_command_sequence, c.sequence, "tick {k}: {fb:?}");
+        }
     }
 }
