@@ -50,7 +50,42 @@ fn check_loops(doc: &Value) {
     }
 }
 
-/// The paper's headline, flown for real: VAL at 3.37 kg takes off and tracks the path.
+/// The triggered chain, as `valhil run` flies it by default (the built-in `deploy/sim.toml`
+/// sets `run.schedule = "triggered"`; the test below flies the whole mission on it): the
+/// sensors, control and actuators loops say `triggered` and tick once per AHRS solution
+/// (200 Hz, not their 1 kHz / 400 Hz timer rates): control as often as the sensors, the
+/// actuators as often as control (within 2 %: deadline ticks at the start); the plant stays
+/// on its timer. The whole path, sensor frame sent to ESC command frame sent, is measured.
+fn check_triggered_chain(doc: &Value) {
+    let loops = &doc["loops"];
+    let l = |n: &str, k: &str| -> Value { loops[n][k].clone() };
+    for node in ["sensors", "control", "actuators"] {
+        assert_eq!(l(node, "schedule"), "triggered", "{loops}");
+    }
+    assert_eq!(l("plant", "schedule"), "timer", "{loops}");
+    let ticks = |n: &str| l(n, "ticks").as_f64().unwrap_or(0.0);
+    // Not on their timers: the plant ticks at up to 1 kHz (fewer when its loop skips late
+    // slots), the AHRS sends at 200 Hz.
+    for node in ["sensors", "control", "actuators"] {
+        let r = ticks(node) / ticks("plant");
+        assert!(r < 0.4, "{node}: {r:.3} of the plant's ticks: {loops}");
+    }
+    let (s, c, a) = (ticks("sensors"), ticks("control"), ticks("actuators"));
+    assert!(
+        (c / s - 1.0).abs() < 0.02 && (a / c - 1.0).abs() < 0.02,
+        "{loops}"
+    );
+    let e2e = &doc["sensor_to_esc"];
+    let frames = e2e["samples"].as_f64().unwrap_or(0.0);
+    assert!(
+        frames > 0.8 * c,
+        "{frames} sensor frames measured of {c} control ticks: {e2e}"
+    );
+    assert!(e2e["median_us"].as_f64().unwrap() > 0.0, "{e2e}");
+}
+
+/// The paper's headline, flown for real: VAL at 3.37 kg takes off and tracks the path, on
+/// the triggered schedule of the built-in bench config.
 #[test]
 fn val_at_3_37_kg_reaches_altitude_and_tracks_over_shm() {
     let _one = serial();
@@ -68,6 +103,7 @@ fn val_at_3_37_kg_reaches_altitude_and_tracks_over_shm() {
     );
     assert_eq!(doc["lost_samples"], 0, "{doc}");
     check_loops(&doc);
+    check_triggered_chain(&doc);
     check_candump(&doc, &dir);
     std::fs::remove_dir_all(&dir).ok();
 }

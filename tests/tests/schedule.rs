@@ -1,9 +1,10 @@
 //! `run.schedule` and `run.trigger_timeout_s`, seen from outside the code that reads them: a
-//! whole `valhil run` on the triggered schedule, its loops observed in the summary and on
-//! their `health/<node>` streams, and the deadline path with the state producer killed.
-//! No test judges a time: counts and ratios of counts only.
+//! whole `valhil run` on the timer schedule (the triggered one, the bench default, is flown
+//! by `hil_run.rs` and checked there), the loops observed in the
+//! summary and on their `health/<node>` streams, and the deadline path of the triggered
+//! schedule with the state producer killed. No test judges a time: counts and ratios of
+//! counts only.
 
-use serde_json::Value;
 use valhil_core::ipc::samples::{Event, EventCode, LoopHealth, NodeId};
 use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::run::{Run, node_pid, scratch, serial, signal, wait_for, write_config};
@@ -15,20 +16,18 @@ fn own_bus(dir: &std::path::Path) -> String {
     )
 }
 
-/// VAL at 3.37 kg flies the whole mission on the triggered schedule and tracks. The sensors,
-/// control and actuators loops say `triggered` and tick once per AHRS solution (200 Hz, not
-/// their 1 kHz / 400 Hz timer rates): the control loop as often as the sensors loop, the
-/// actuators as often as control (within 2 %: deadline ticks at the start); the plant stays on
-/// its timer. The whole path, sensor
-/// frame to ESC command frame, is measured for most sensor frames.
+/// `run.schedule = "timer"` over the bench config: VAL at 3.37 kg flies the whole mission on
+/// the timers and tracks; each loop says `timer` and ticks at its `run.rates.<node>_hz`
+/// (control about as often as the plant, 1 kHz, the actuators about 0.4 times, 400 Hz), and
+/// the whole path is measured on the timers too.
 #[test]
-fn the_triggered_schedule_flies_the_mission_at_the_sensor_rate() {
+fn the_timer_schedule_flies_the_mission_at_the_configured_rates() {
     let _one = serial();
-    let dir = scratch("sched-trig");
+    let dir = scratch("sched-timer");
     let cfg = write_config(
         &dir,
-        "trig.toml",
-        "[run]\nauto_arm = true\nschedule = \"triggered\"\n[run.tic]\nports = [\"emulated\"]\n",
+        "timer.toml",
+        "[run]\nauto_arm = true\nschedule = \"timer\"\n[run.tic]\nports = [\"emulated\"]\n",
     );
     let out = Run::builder(&dir).bus(&own_bus(&dir)).config(&cfg).output();
     assert_eq!(out.code, Some(0), "{}", out.stderr);
@@ -37,32 +36,24 @@ fn the_triggered_schedule_flies_the_mission_at_the_sensor_rate() {
     assert_eq!(doc["tracks"], true, "{doc}");
     assert_eq!(doc["failsafes"], 0, "{doc}");
     let loops = &doc["loops"];
-    let l = |n: &str, k: &str| -> &Value { &loops[n][k] };
-    for node in ["sensors", "control", "actuators"] {
-        assert_eq!(l(node, "schedule"), "triggered", "{loops}");
+    for node in ["plant", "sensors", "control", "actuators"] {
+        assert_eq!(loops[node]["schedule"], "timer", "{loops}");
     }
-    assert_eq!(l("plant", "schedule"), "timer", "{loops}");
-    let ticks = |n: &str| l(n, "ticks").as_f64().unwrap_or(0.0);
-    // Not on their timers: the plant ticks at up to 1 kHz (fewer when its loop skips late
-    // slots), the AHRS sends at 200 Hz, so each triggered loop ticks far less often than a
-    // 1 kHz timer would have made control tick.
-    for node in ["sensors", "control", "actuators"] {
-        let r = ticks(node) / ticks("plant");
-        assert!(r < 0.4, "{node}: {r:.3} of the plant's ticks: {loops}");
-    }
-    // One tick per AHRS solution along the chain.
-    let (s, c, a) = (ticks("sensors"), ticks("control"), ticks("actuators"));
+    let ticks = |n: &str| loops[n]["ticks"].as_f64().unwrap_or(0.0);
+    let r = ticks("control") / ticks("plant");
     assert!(
-        (c / s - 1.0).abs() < 0.02 && (a / c - 1.0).abs() < 0.02,
-        "{loops}"
+        (r - 1.0).abs() < 0.1,
+        "control / plant ticks {r:.3}: {loops}"
     );
-    let e2e = &doc["sensor_to_esc"];
-    let frames = e2e["samples"].as_f64().unwrap_or(0.0);
+    let r = ticks("actuators") / ticks("control");
     assert!(
-        frames > 0.8 * c,
-        "{frames} sensor frames measured of {c} control ticks: {e2e}"
+        (r - 0.4).abs() < 0.05,
+        "actuators / control ticks {r:.3}: {loops}"
     );
-    assert!(e2e["median_us"].as_f64().unwrap() > 0.0, "{e2e}");
+    assert!(
+        doc["sensor_to_esc"]["samples"].as_u64().unwrap_or(0) > 1000,
+        "{doc}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
