@@ -165,13 +165,20 @@ fn arming_with_the_controller_stopped_sends_no_rotor_command() {
     let before_arm = now_ns();
     // Arm (the reply may come before or after the watchdog trips; the events tell).
     let _ = operator("arm", &prefix);
-    wait_event(&mut events, NodeId::Actuators, EventCode::Armed, "arming");
-    let why = wait_event(
-        &mut events,
-        NodeId::Actuators,
-        EventCode::Failsafe,
-        "the watchdog's failsafe",
-    );
+    // Both in one wait: the failsafe follows the arming by 50 ms, often within one drain.
+    let (mut armed, mut failsafe) = (false, None::<String>);
+    wait_for("arming and the watchdog's failsafe", || {
+        let _ = events.drain(|e| {
+            if e.node_id() == NodeId::Actuators {
+                armed |= e.kind() == Some(EventCode::Armed);
+                if failsafe.is_none() && e.kind() == Some(EventCode::Failsafe) {
+                    failsafe = Some(e.message().to_string());
+                }
+            }
+        });
+        armed && failsafe.is_some()
+    });
+    let why = failsafe.unwrap_or_default();
     assert!(why.contains("no fresh actuator command"), "{why}");
     // Every ESC command from before arming until well after the failsafe: all zero.
     let mut seen_after_arm = 0u64;

@@ -150,7 +150,10 @@ fn valhil_test_judges_scenarios_and_writes_junit() {
     let dir = scratch("faults-scenarios");
     let sc = dir.join("scen");
     std::fs::create_dir_all(&sc).unwrap();
-    let base = "[config.run]\npayload_kg = 0.5\n[config.mission]\naltitude_m = 1.0\nwaypoints_m = [[0.0, 0.0]]\nhold_s = 1.0\n";
+    // On the timers: there a bus-off is seen as a lost ESC first. On the triggered schedule of
+    // the bench config the command watchdog and the ESC timeout trip within a few ms of each
+    // other (no new AHRS frame: no new state, no command), so the reason would be a race.
+    let base = "[config.run]\npayload_kg = 0.5\nschedule = 'timer'\n[config.mission]\naltitude_m = 1.0\nwaypoints_m = [[0.0, 0.0]]\nhold_s = 1.0\n";
     std::fs::write(
         sc.join("a-bus-off.toml"),
         format!(

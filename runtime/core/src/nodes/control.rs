@@ -204,10 +204,9 @@ pub struct ControlPorts {
 
 impl Ports<ControlNode> for ControlPorts {
     fn read(&mut self) -> ControlInput {
-        let state = match self.pending.take() {
-            Some(s) => Some(s),
-            None => self.state.latest().ok().flatten(),
-        };
+        // The sample that triggered the tick, unless a newer one arrived since.
+        let pending = self.pending.take();
+        let state = self.state.latest().ok().flatten().or(pending);
         let input = ControlInput {
             state,
             feedback: self.feedback.latest().ok().flatten(),

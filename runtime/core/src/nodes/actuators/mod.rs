@@ -317,10 +317,9 @@ impl<B: CanBus, T: TicLink> Ports<ActuatorsNode<B, T>> for ActuatorsPorts {
     fn read(&mut self) -> ActuatorsInput {
         let mut operator = Vec::new();
         let _ = self.operator.drain(|op| operator.push(*op));
-        let command = match self.pending.take() {
-            Some(c) => Some(c),
-            None => self.command.latest().ok().flatten(),
-        };
+        // The sample that triggered the tick, unless a newer one arrived since.
+        let pending = self.pending.take();
+        let command = self.command.latest().ok().flatten().or(pending);
         ActuatorsInput {
             operator,
             command: command.or(self.command.last().copied()),
