@@ -124,6 +124,19 @@ pub fn serve_peer_if_requested() -> Option<Result<()>> {
     valhil_bench::ipc::serve_bench_peer_if_requested().map(|r| r.context("ipc bench peer"))
 }
 
+/// Runs `bench` with this program's path and a scratch folder of its own
+/// (`valhil-bench-<name>-<pid>` in the temp dir), removed afterwards whatever the result.
+fn with_scratch<T>(
+    name: &str,
+    bench: impl FnOnce(&std::path::Path, &std::path::Path) -> Result<T>,
+) -> Result<T> {
+    let exe = std::env::current_exe().context("finding this program's path")?;
+    let dir = std::env::temp_dir().join(format!("valhil-bench-{name}-{}", std::process::id()));
+    let r = bench(&exe, &dir);
+    let _ = std::fs::remove_dir_all(&dir);
+    r
+}
+
 /// Runs the benchmark `what` and prints its report.
 pub fn bench(what: BenchWhat) -> Result<()> {
     match what {
@@ -179,12 +192,9 @@ pub fn bench(what: BenchWhat) -> Result<()> {
             pairs,
             duration_s,
         } => {
-            let exe = std::env::current_exe().context("finding this program's path")?;
-            let dir =
-                std::env::temp_dir().join(format!("valhil-bench-chain-{}", std::process::id()));
-            let r = valhil_bench::chain::bench_chain(&exe, &dir, pairs, duration_s);
-            let _ = std::fs::remove_dir_all(&dir);
-            let r = r?;
+            let r = with_scratch("chain", |exe, dir| {
+                valhil_bench::chain::bench_chain(exe, dir, pairs, duration_s)
+            })?;
             print_report(common.json, &r, |r| r.render())
         }
         BenchWhat::Faults {
@@ -192,21 +202,15 @@ pub fn bench(what: BenchWhat) -> Result<()> {
             pairs,
             duration_s,
         } => {
-            let exe = std::env::current_exe().context("finding this program's path")?;
-            let dir =
-                std::env::temp_dir().join(format!("valhil-bench-faults-{}", std::process::id()));
-            let r = valhil_bench::faults::bench_faults(&exe, &dir, pairs, duration_s);
-            let _ = std::fs::remove_dir_all(&dir);
-            let r = r?;
+            let r = with_scratch("faults", |exe, dir| {
+                valhil_bench::faults::bench_faults(exe, dir, pairs, duration_s)
+            })?;
             print_report(common.json, &r, |r| r.render())
         }
         BenchWhat::Soak { common, duration_s } => {
-            let exe = std::env::current_exe().context("finding this program's path")?;
-            let dir =
-                std::env::temp_dir().join(format!("valhil-bench-soak-{}", std::process::id()));
-            let r = valhil_bench::soak::bench_soak(&exe, &dir, duration_s);
-            let _ = std::fs::remove_dir_all(&dir);
-            let r = r?;
+            let r = with_scratch("soak", |exe, dir| {
+                valhil_bench::soak::bench_soak(exe, dir, duration_s)
+            })?;
             print_report(common.json, &r, |r| r.render())
         }
         BenchWhat::Sim { common, steps } => bench_sim(&common, steps),

@@ -362,6 +362,7 @@ fn valhil_run_records_every_stream() {
         "vehicle/command/rotor_speed_rad_s/m1",
         "vehicle/command/arm_m/1",
         "vehicle/feedback/esc/1/rpm",
+        "vehicle/feedback/sensor_to_esc_us",
         "vehicle/truth/position_m/z",
         "health/control/jitter_p99_us",
         "health/plant/rate_hz",

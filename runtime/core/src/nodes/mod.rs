@@ -520,20 +520,7 @@ fn drive_timer<N: Node, P: Ports<N>>(
     node.start(samples::now_ns(), ctx)?;
     let mut error: Option<anyhow::Error> = None;
     let looped = lp.run_with_health(
-        |tick| {
-            let input = ports.read();
-            match node.tick(tick, input, ctx) {
-                Ok(out) => {
-                    ports.write(&out);
-                    ports.after_tick(tick, &out);
-                    ControlFlow::Continue(())
-                }
-                Err(e) => {
-                    error = Some(e);
-                    ControlFlow::Break(())
-                }
-            }
-        },
+        |tick| step(ctx, node, ports, tick, &mut error),
         |h| hp.publish(h),
     );
     let stopped = node.stop(samples::now_ns(), ctx);
@@ -543,6 +530,29 @@ fn drive_timer<N: Node, P: Ports<N>>(
     }
     looped?;
     stopped
+}
+
+/// One tick of either schedule: reads the inputs, ticks the node, publishes its outputs; a
+/// failed tick keeps its error in `error` and ends the loop.
+fn step<N: Node, P: Ports<N>>(
+    ctx: &mut NodeContext,
+    node: &mut N,
+    ports: &mut P,
+    tick: &Tick,
+    error: &mut Option<anyhow::Error>,
+) -> ControlFlow<()> {
+    let input = ports.read();
+    match node.tick(tick, input, ctx) {
+        Ok(out) => {
+            ports.write(&out);
+            ports.after_tick(tick, &out);
+            ControlFlow::Continue(())
+        }
+        Err(e) => {
+            *error = Some(e);
+            ControlFlow::Break(())
+        }
+    }
 }
 
 fn drive_triggered<N: Node, P: Ports<N>>(
@@ -576,18 +586,7 @@ fn drive_triggered<N: Node, P: Ports<N>>(
             if error.is_some() {
                 return ControlFlow::Break(());
             }
-            let input = ports.read();
-            match node.tick(tick, input, ctx) {
-                Ok(out) => {
-                    ports.write(&out);
-                    ports.after_tick(tick, &out);
-                    ControlFlow::Continue(())
-                }
-                Err(e) => {
-                    *error = Some(e);
-                    ControlFlow::Break(())
-                }
-            }
+            step(ctx, &mut **node, &mut **ports, tick, error)
         },
         |h| hp.publish(h),
     );

@@ -460,6 +460,26 @@ mod tests {
             }
         }
 
+        /// A bench whose ESCs have reported for 100 ms (40 ticks with a fresh state), then
+        /// armed by the operator.
+        fn armed() -> Self {
+            let mut b = Self::new();
+            for _ in 0..40 {
+                let state = b.state();
+                b.tick(ActuatorsInput {
+                    state: Some(state),
+                    ..ActuatorsInput::default()
+                });
+            }
+            let state = b.state();
+            b.tick(ActuatorsInput {
+                operator: arm(),
+                state: Some(state),
+                ..ActuatorsInput::default()
+            });
+            b
+        }
+
         fn now(&self) -> u64 {
             T0 + self.index * PERIOD
         }
@@ -584,20 +604,7 @@ mod tests {
     /// and as an event; the rotors stay stopped.
     #[test]
     fn no_fresh_command_after_arming_is_a_failsafe() {
-        let mut b = Bench::new();
-        for _ in 0..40 {
-            let state = b.state();
-            b.tick(ActuatorsInput {
-                state: Some(state),
-                ..ActuatorsInput::default()
-            });
-        }
-        let state = b.state();
-        b.tick(ActuatorsInput {
-            operator: arm(),
-            state: Some(state),
-            ..ActuatorsInput::default()
-        });
+        let mut b = Bench::armed();
         assert_eq!(b.node.safety().state(), SafetyState::Armed);
         // 50 ms watchdog at 2.5 ms a tick.
         let mut fb = ActuatorFeedback::default();
@@ -667,20 +674,7 @@ mod tests {
     /// early tick, every tick on the 2.5 ms grid sends its own command.
     #[test]
     fn a_deferred_command_does_not_lock_every_later_one_a_tick_late() {
-        let mut b = Bench::new();
-        for _ in 0..40 {
-            let state = b.state();
-            b.tick(ActuatorsInput {
-                state: Some(state),
-                ..ActuatorsInput::default()
-            });
-        }
-        let state = b.state();
-        b.tick(ActuatorsInput {
-            operator: arm(),
-            state: Some(state),
-            ..ActuatorsInput::default()
-        });
+        let mut b = Bench::armed();
         let mut c = command(500, b.now());
         let on_grid = b.tick(ActuatorsInput {
             command: Some(c),
