@@ -2,12 +2,15 @@
 //! mounts; it needs root, as the suite has here) reports the `.rrd` as partial with the
 //! samples the logger could not write counted as lost, and a candump log of whole lines only
 //! whose line count is the summary's; a logger killed mid-run leaves a file the summary names
-//! as partial, not as absent.
+//! as partial, not as absent; a logger that cannot open its file leaves the run unrecorded
+//! and the file named as missing.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use valhil_tests::run::{Run, pids_of, scratch, serial, signal, unique, wait_for, write_config};
+use valhil_tests::run::{
+    Run, node_pids, pids_of, scratch, serial, signal, unique, wait_for, write_config,
+};
 
 fn config(dir: &Path, prefix: &str) -> PathBuf {
     write_config(
@@ -127,12 +130,15 @@ fn a_logger_killed_mid_run_leaves_a_partial_recording_named_in_the_summary() {
         .arg("--rrd")
         .arg(&rrd)
         .spawn();
-    // The logger is up and has put something in the file (its header and a first flush).
+    // The logger is up, the supervisor has its `ready` (it starts the nodes only after that:
+    // a logger killed before it would be one that never started, another case, below) and
+    // the file holds more than the header and the blueprint the logger writes before `ready`.
     let mut logger_pid = None;
-    wait_for("a logger with a file", || {
+    wait_for("a ready logger with a file", || {
         logger_pid = pids_of(&format!("valhil-logger --prefix {prefix}"))
             .first()
             .copied()
+            .filter(|_| !node_pids("plant", &prefix).is_empty())
             .filter(|_| std::fs::metadata(&rrd).is_ok_and(|m| m.len() > 4096));
         logger_pid.is_some()
     });
@@ -147,5 +153,39 @@ fn a_logger_killed_mid_run_leaves_a_partial_recording_named_in_the_summary() {
         "no report from a killed logger: {doc}"
     );
     assert!(stderr.contains("valhil-logger exited"), "{stderr}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_logger_that_cannot_open_its_file_leaves_the_recording_named_as_missing() {
+    let _one = serial();
+    let dir = scratch("lost-open");
+    let prefix = unique("lostopen");
+    let cfg = config(&dir, &prefix);
+    // The recording's directory cannot be made: a plain file is in the way.
+    std::fs::write(dir.join("in-the-way"), b"").unwrap();
+    let rrd = dir.join("in-the-way").join("run.rrd");
+    let out = Run::builder(&dir)
+        .with_logger()
+        .args(["--duration", "2"])
+        .config(&cfg)
+        .arg("--rrd")
+        .arg(&rrd)
+        .output();
+    let doc = out.summary();
+    let stderr = &out.stderr;
+    // The run flies unrecorded, and says so: the file it was asked for is named as missing.
+    assert!(
+        stderr.contains("valhil-logger did not report ready"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("in-the-way"),
+        "the logger's own error: {stderr}"
+    );
+    assert_eq!(doc["rrd"], rrd.to_str().unwrap(), "named, not null: {doc}");
+    assert_eq!(doc["rrd_status"], "missing", "{doc}");
+    assert!(doc["logger_samples"].is_null(), "{doc}");
+    assert!(!rrd.exists());
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -363,7 +363,8 @@ pub enum RrdStatus {
     /// The file holds only part of the run: the logger died or was killed before its report
     /// (the file is readable up to its last flush), or it could not write everything.
     Partial,
-    /// The logger ran but left no file.
+    /// A recording was asked for but there is no file: the logger could not start (its
+    /// warning says why) or left none.
     Missing,
 }
 
@@ -483,12 +484,16 @@ impl RunSummary {
                 j.display()
             );
         }
-        if let Some(rrd) = &self.rrd {
+        if let (Some(rrd), Some(RrdStatus::Missing)) = (&self.rrd, self.rrd_status) {
+            s += &format!(
+                "  recording (missing: no file): {} (see the logger's warning above)\n",
+                rrd.display()
+            );
+        } else if let Some(rrd) = &self.rrd {
             s += &format!(
                 "  recording{}: {} ({} samples, {} lost; view it with `rerun {}`)\n",
                 match self.rrd_status {
                     Some(RrdStatus::Partial) => " (partial)",
-                    Some(RrdStatus::Missing) => " (missing: no file)",
                     _ => "",
                 },
                 rrd.display(),
@@ -923,6 +928,31 @@ mod tests {
             busy_s: 0.5,
             throughput_samples_per_busy_s: 20.0,
         }
+    }
+
+    /// The rendered summary says which recording it is: partial, missing (no "view it"), or
+    /// whole.
+    #[test]
+    fn the_rendered_summary_names_the_recording_and_its_status() {
+        let mut s = summary();
+        s.rrd = Some(PathBuf::from("/r/run.rrd"));
+        s.rrd_status = Some(RrdStatus::Partial);
+        let partial = s.render();
+        assert!(
+            partial.contains("recording (partial): /r/run.rrd"),
+            "{partial}"
+        );
+        s.rrd_status = Some(RrdStatus::Missing);
+        let missing = s.render();
+        assert!(
+            missing.contains("recording (missing: no file): /r/run.rrd"),
+            "{missing}"
+        );
+        assert!(!missing.contains("view it"), "{missing}");
+        s.rrd_status = Some(RrdStatus::Complete);
+        let whole = s.render();
+        assert!(whole.contains("recording: /r/run.rrd ("), "{whole}");
+        assert!(whole.contains("view it with `rerun /r/run.rrd`"), "{whole}");
     }
 
     /// A summary serialised and read back is the same summary, and serialises to the same

@@ -354,14 +354,21 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         Some(p) => absolute(p.clone())?,
         None => run_dir.with_extension("rrd"),
     };
+    // The recording of a logger that was asked for but did not start, or died during the
+    // run: named in the summary as partial (a file was left) or missing, never as absent.
+    let mut logger_gone: Option<PathBuf> = None;
     let mut logger = if cfg.run.logger && !opts.no_logger {
-        spawn_logger(
+        let l = spawn_logger(
             &exe,
             &config_path,
             &prefix,
             &rrd_path,
             opts.connect.as_deref(),
-        )
+        );
+        if l.is_none() {
+            logger_gone = Some(rrd_path.clone());
+        }
+        l
     } else {
         if opts.rrd.is_some() || opts.connect.is_some() {
             eprintln!("valhil run: warning: [run] logger = false, --rrd and --connect are ignored");
@@ -462,8 +469,6 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut fatal: Option<String> = None;
     let mut start_failure: Option<String> = None;
     let mut stalls = 0u32;
-    // The recording of a logger that died during the run: partial, not absent.
-    let mut logger_gone: Option<PathBuf> = None;
     let live = opts.live && std::io::stderr().is_terminal();
     let mut last_status = Instant::now();
     let mut run_status = RunStatus::default();
