@@ -107,11 +107,12 @@ fn line<'a>(screen: &'a str, start: &str) -> Option<&'a str> {
     screen.lines().find(|l| l.starts_with(start))
 }
 
-/// The control row's rate column (the third field), when it is a number.
+/// The control row's rate column (the fourth field, after name, state and schedule), when it
+/// is a number.
 fn control_rate_hz(screen: &str) -> Option<f64> {
     line(screen, "control")?
         .split_whitespace()
-        .nth(2)?
+        .nth(3)?
         .parse()
         .ok()
 }
@@ -173,6 +174,11 @@ fn top_in_tmux_shows_a_live_run_arms_it_and_sees_it_end() {
     );
     let rate = control_rate_hz(&s).unwrap();
     assert!(rate > 0.0, "control rate {rate}:\n{s}");
+    // This config leaves `run.schedule` at its default: every loop on its timer.
+    assert!(
+        line(&s, "control").is_some_and(|l| l.split_whitespace().nth(2) == Some("timer")),
+        "the control loop's schedule:\n{s}"
+    );
     for node in ["plant", "sensors", "actuators"] {
         assert!(
             line(&s, node).is_some_and(|l| l.contains("running")),

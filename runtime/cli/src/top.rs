@@ -18,6 +18,7 @@ use ratatui::layout::{Constraint, Layout};
 use ratatui::style::{Color, Modifier, Style};
 use ratatui::text::{Line, Span};
 use ratatui::widgets::Paragraph;
+use valhil_core::config::Schedule;
 use valhil_core::ipc::inject::{InjectClient, InjectRequest};
 use valhil_core::ipc::samples::{EventLevel, NodeState, PhaseCode, now_ns};
 use valhil_core::ipc::services::ServiceSet;
@@ -263,7 +264,7 @@ pub fn draw(frame: &mut Frame, live: &RunView, ui: &Ui, now_ns: u64) {
 
     // Nodes.
     let mut rows = vec![Line::styled(
-        "node       state       rate Hz  jitter p99  exec p99   misses  restarts",
+        "node       state      sched      rate Hz  late p99  exec p99  misses restarts",
         Style::new().add_modifier(Modifier::UNDERLINED),
     )];
     for (i, n) in view.nodes.iter().enumerate() {
@@ -275,13 +276,19 @@ pub fn draw(frame: &mut Frame, live: &RunView, ui: &Ui, now_ns: u64) {
             (None, false) => "ticking".to_string(),
         };
         let h = n.health;
+        // How late the tick started: against its timer (wake jitter), or after the sample
+        // that triggered it (trigger-to-start latency).
+        let sched = h.map_or("-", |h| {
+            Schedule::from_code(h.schedule).map_or("?", Schedule::name)
+        });
         let line = format!(
-            "{:<10} {:<10} {} {} us {} us {:>8} {:>9}",
+            "{:<10} {:<10} {:<9} {} {} us {} us {:>7} {:>8}",
             n.key,
             state,
+            sched,
             fmt_opt(h.map(|h| h.measured_rate_hz), 8, 1),
-            fmt_opt(h.map(|h| h.jitter.p99_ns as f64 / 1e3), 8, 0),
-            fmt_opt(h.map(|h| h.exec.p99_ns as f64 / 1e3), 7, 0),
+            fmt_opt(h.map(|h| h.jitter.p99_ns as f64 / 1e3), 6, 0),
+            fmt_opt(h.map(|h| h.exec.p99_ns as f64 / 1e3), 6, 0),
             h.map_or("-".to_string(), |h| h.deadline_misses.to_string()),
             n.restarts,
         );
@@ -311,10 +318,15 @@ pub fn draw(frame: &mut Frame, live: &RunView, ui: &Ui, now_ns: u64) {
         fmt_opt(view.tracking_error_m(), 5, 2),
         fmt_opt(view.status.map(|s| s.rms_xy_m), 5, 2),
     )));
+    let (e2e_med, e2e_p99) = view
+        .sensor_to_esc_us()
+        .map_or((None, None), |(m, p)| (Some(m), Some(p)));
     f.push(Line::from(format!(
-        "state->command median {} us  p99 {} us",
-        fmt_opt(lat_med, 6, 0),
-        fmt_opt(lat_p99, 6, 0),
+        "state->command med {} p99 {} us  sensor->esc med {} p99 {} us",
+        fmt_opt(lat_med, 5, 0),
+        fmt_opt(lat_p99, 5, 0),
+        fmt_opt(e2e_med, 5, 0),
+        fmt_opt(e2e_p99, 5, 0),
     )));
     let four = |v: Option<[f64; 4]>, w: usize, p: usize| -> String {
         (0..4)
@@ -597,6 +609,11 @@ mod tests {
                     ..DurationStats::default()
                 },
                 deadline_misses: 17,
+                schedule: if node == NodeId::Plant {
+                    Schedule::Timer.code()
+                } else {
+                    Schedule::Triggered.code()
+                },
                 ..LoopHealth::default()
             });
         }
@@ -618,6 +635,8 @@ mod tests {
         });
         let mut fb = ActuatorFeedback {
             armed: 1,
+            esc_command_source_ns: 7_000_000_000,
+            esc_command_sent_ns: 7_000_312_000,
             failsafe_count: 2,
             rotor_speed_rad_s: [500.0; 4],
             arm_m: [0.25; 4],
@@ -666,13 +685,22 @@ mod tests {
             "{control}"
         );
         assert!(control.trim_end().ends_with('3'), "restarts: {control}");
+        assert!(control.contains("triggered"), "{control}");
         assert!(row(&lines, "plant").contains("1000.4"), "{all}");
+        assert!(row(&lines, "plant").contains("timer"), "{all}");
+        assert!(row(&lines, "node").contains("late p99"), "{all}");
+        assert!(lines.iter().all(|l| l.chars().count() <= 80), "{all}");
         assert!(row(&lines, "actuators").contains("400.1"), "{all}");
         let phase = row(&lines, "phase");
         assert!(phase.contains("path") && phase.contains("1.95"), "{phase}");
         // Horizontal error: hypot(0.3, 0.4) = 0.5.
         assert!(phase.contains("0.50") && phase.contains("0.28"), "{phase}");
-        assert!(row(&lines, "state->command").contains("480"), "{all}");
+        let latency = row(&lines, "state->command");
+        assert!(latency.contains("med   480 p99   480 us"), "{latency}");
+        assert!(
+            latency.contains("sensor->esc med   312 p99   312 us"),
+            "{latency}"
+        );
         let rotors = row(&lines, "rotor");
         for x in ["501.5", "502.5", "503.5", "504.5", "500.0"] {
             assert!(rotors.contains(x), "{x} in {rotors}");

@@ -30,7 +30,8 @@ use crate::stats::Summary;
 /// Events the view keeps (newest first).
 pub const MAX_EVENTS: usize = 200;
 
-/// State-to-command latencies the view keeps for its median and p99 (the newest ones).
+/// Latencies the view keeps for each median and p99 it shows (the newest ones): state to
+/// command, and sensor frame to ESC command frame.
 pub const LATENCY_WINDOW: usize = 1000;
 
 /// A node whose newest health sample is older than this (ns) is shown as silent.
@@ -92,6 +93,8 @@ pub struct RunView {
     /// Samples fed so far (all streams).
     pub samples: u64,
     latencies_ns: VecDeque<u64>,
+    sensor_to_esc_ns: VecDeque<u64>,
+    last_source_ns: u64,
 }
 
 impl RunView {
@@ -116,6 +119,8 @@ impl RunView {
             events: VecDeque::new(),
             samples: 0,
             latencies_ns: VecDeque::new(),
+            sensor_to_esc_ns: VecDeque::new(),
+            last_source_ns: 0,
         }
     }
 
@@ -175,9 +180,20 @@ impl RunView {
         self.command = Some(*c);
     }
 
-    /// The actuators' feedback.
+    /// The actuators' feedback: also the end-to-end latency of the ESC command its tick
+    /// sent, once per sensor frame (ticks that resent a command for the same frame count once,
+    /// as in the run summary).
     pub fn on_feedback(&mut self, f: &ActuatorFeedback) {
         self.samples += 1;
+        if let Some(ns) = f.end_to_end_ns()
+            && f.esc_command_source_ns != self.last_source_ns
+        {
+            self.last_source_ns = f.esc_command_source_ns;
+            if self.sensor_to_esc_ns.len() == LATENCY_WINDOW {
+                self.sensor_to_esc_ns.pop_front();
+            }
+            self.sensor_to_esc_ns.push_back(ns);
+        }
         self.feedback = Some(*f);
     }
 
@@ -218,6 +234,13 @@ impl RunView {
     /// Median and p99 of the newest state-to-command latencies (µs).
     pub fn state_to_command_us(&self) -> Option<(f64, f64)> {
         let mut v: Vec<u64> = self.latencies_ns.iter().copied().collect();
+        let s = Summary::of(&mut v)?;
+        Some((s.median as f64 / 1e3, s.p99 as f64 / 1e3))
+    }
+
+    /// Median and p99 of the newest sensor-frame-to-ESC-command latencies (µs).
+    pub fn sensor_to_esc_us(&self) -> Option<(f64, f64)> {
+        let mut v: Vec<u64> = self.sensor_to_esc_ns.iter().copied().collect();
         let s = Summary::of(&mut v)?;
         Some((s.median as f64 / 1e3, s.p99 as f64 / 1e3))
     }
@@ -379,6 +402,34 @@ mod tests {
         // A command without a state stamp (none fresh) adds nothing.
         v.on_command(&ActuatorCommand::default());
         assert_eq!(v.state_to_command_us(), Some((100.0, 100.0)));
+    }
+
+    #[test]
+    fn sensor_to_esc_counts_each_sensor_frame_once_over_the_newest_window() {
+        let mut v = RunView::new("t");
+        assert_eq!(v.sensor_to_esc_us(), None);
+        let fb = |source_ns: u64, sent_ns: u64| ActuatorFeedback {
+            esc_command_source_ns: source_ns,
+            esc_command_sent_ns: sent_ns,
+            ..ActuatorFeedback::default()
+        };
+        // A slow window, then a window of 300 µs frames each resent by a second tick 2.5 ms
+        // later (400 Hz actuators, 200 Hz AHRS): the resend is the same frame, not counted.
+        for i in 0..LATENCY_WINDOW as u64 {
+            v.on_feedback(&fb(
+                1_000_000 + i * 10_000,
+                1_000_000 + i * 10_000 + 9_000_000,
+            ));
+        }
+        for i in 0..LATENCY_WINDOW as u64 {
+            let source = 100_000_000 + i * 5_000_000;
+            v.on_feedback(&fb(source, source + 300_000));
+            v.on_feedback(&fb(source, source + 2_800_000));
+        }
+        assert_eq!(v.sensor_to_esc_us(), Some((300.0, 300.0)));
+        // A tick that sent no command (no sent stamp) adds nothing.
+        v.on_feedback(&fb(900_000_000, 0));
+        assert_eq!(v.sensor_to_esc_us(), Some((300.0, 300.0)));
     }
 
     #[test]
