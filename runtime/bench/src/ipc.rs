@@ -3,6 +3,10 @@
 //!
 //! - `raw iceoryx2`: the bare iceoryx2 publish-subscribe API (`ipc` flavour, default service
 //!   settings, `loan_uninit` → `write_payload` → `send`, `receive`);
+//! - `raw, valhil settings`: the same bare API on a service opened with the settings of
+//!   valhil's streams ([`stream_settings`] of `state`; the one-sample subscriber buffer of a
+//!   [`ServiceSet::newest_subscriber`] and the publisher loans the valhil series has): with
+//!   the two series around it, it tells what the settings cost from what valhil's layer costs;
 //! - `valhil`: the [`services`](valhil_core::ipc::services) layer the nodes use: a
 //!   [`SamplePublisher::publish`] of a [`StateEstimate`] on the `state` stream of one run
 //!   prefix, read with [`SampleSubscriber::latest`], and the echo back on `state` of a second
@@ -23,10 +27,14 @@
 //! small machine the figures measure the scheduler as much as the transport: treat them as
 //! indicative; no test asserts on them.
 //!
-//! The valhil series costs one more iceoryx2 `receive()` per direction than the raw one:
-//! [`SampleSubscriber::latest`] must see an empty queue to know it holds the newest sample
-//! (an empty `receive()` measured 55 to 90 ns in-process on the development machine), plus
-//! the per-publisher sequence check; its `state` service also keeps a history of 1.
+//! The valhil series reads with a [`ServiceSet::newest_subscriber`], as the control and
+//! actuators loops do: its [`SampleSubscriber::latest`] takes the one sample the queue holds,
+//! where a buffered subscriber's must drain the queue and then see it empty, one more
+//! shared-memory `receive()` per hop on the critical path (the layer then measured 1.16 to
+//! 1.19 times the same settings bare). What is left of the layer is the per-publisher
+//! sequence check and the copy out of shared memory; the settings (room for eight
+//! subscribers of up to 512 samples, and the history the data-path streams no longer keep)
+//! cost the rest.
 //!
 //! # The peer process
 //!
@@ -65,8 +73,8 @@ use serde::{Deserialize, Serialize};
 
 use valhil_core::ipc::samples::{StateEstimate, now_ns};
 use valhil_core::ipc::services::{
-    Flavour, SamplePublisher, SampleSubscriber, ServiceError, ServiceSet, Stream, domain_config,
-    service_name,
+    Flavour, MAX_LOANED_SAMPLES, SamplePublisher, SampleSubscriber, ServiceError, ServiceSet,
+    Stream, domain_config, service_name, stream_settings,
 };
 use valhil_core::stats::Summary;
 
@@ -75,7 +83,10 @@ use valhil_core::stats::Summary;
 pub const PEER_ENV: &str = "VALHIL_IPC_BENCH_PEER";
 
 /// The median ratio valhil / raw iceoryx2 the service layer aims at.
-pub const TARGET_VALHIL_OVER_RAW: f64 = 1.2;
+pub const TARGET_VALHIL_OVER_RAW: f64 = 1.1;
+
+/// The p99 ratio valhil / raw iceoryx2 the service layer aims at.
+pub const TARGET_VALHIL_OVER_RAW_P99: f64 = 1.3;
 
 const PAYLOAD_BYTES: usize = std::mem::size_of::<StateEstimate>();
 const MSG_READY: u8 = 0xA0;
@@ -105,12 +116,14 @@ impl Default for BenchIpcConfig {
     }
 }
 
-/// The four transports.
+/// The transports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Transport {
     /// Bare iceoryx2.
     RawIceoryx2,
+    /// Bare iceoryx2 on a service with valhil's stream settings.
+    RawValhilSettings,
     /// valhil's sample path.
     Valhil,
     /// UDP over loopback.
@@ -121,12 +134,19 @@ pub enum Transport {
 
 impl Transport {
     /// Every transport, in report order.
-    pub const ALL: [Transport; 4] = [Self::RawIceoryx2, Self::Valhil, Self::Udp, Self::Crossbeam];
+    pub const ALL: [Transport; 5] = [
+        Self::RawIceoryx2,
+        Self::RawValhilSettings,
+        Self::Valhil,
+        Self::Udp,
+        Self::Crossbeam,
+    ];
 
     /// Display name.
     pub fn label(self) -> &'static str {
         match self {
             Self::RawIceoryx2 => "raw iceoryx2",
+            Self::RawValhilSettings => "raw, valhil settings",
             Self::Valhil => "valhil",
             Self::Udp => "udp loopback",
             Self::Crossbeam => "crossbeam (threads)",
@@ -139,6 +159,7 @@ impl Transport {
             Self::Valhil => 2,
             Self::Udp => 3,
             Self::Crossbeam => 4,
+            Self::RawValhilSettings => 5,
         }
     }
 
@@ -196,8 +217,13 @@ pub struct IpcBenchReport {
     pub series: Vec<SeriesStats>,
     /// valhil median / raw iceoryx2 median (target ≤ [`TARGET_VALHIL_OVER_RAW`]).
     pub valhil_over_raw_median: f64,
-    /// valhil p99 / raw iceoryx2 p99.
+    /// valhil p99 / raw iceoryx2 p99 (target ≤ [`TARGET_VALHIL_OVER_RAW_P99`]).
     pub valhil_over_raw_p99: f64,
+    /// Raw iceoryx2 with valhil's settings, median / raw iceoryx2 median: what the settings
+    /// cost.
+    pub settings_over_raw_median: f64,
+    /// valhil median / raw iceoryx2 with valhil's settings median: what valhil's layer costs.
+    pub valhil_over_settings_median: f64,
     /// UDP median / valhil median.
     pub udp_over_valhil_median: f64,
     /// How the figures were taken.
@@ -236,15 +262,20 @@ impl IpcBenchReport {
                 us(x.max_ns)
             );
         }
-        let verdict = if self.valhil_over_raw_median <= TARGET_VALHIL_OVER_RAW {
-            "within"
-        } else {
-            "ABOVE"
-        };
+        let verdict = |ratio: f64, target: f64| if ratio <= target { "within" } else { "ABOVE" };
         let _ = writeln!(
             s,
-            "  valhil / raw: median {:.2} ({verdict} the {TARGET_VALHIL_OVER_RAW} target), p99 {:.2}",
-            self.valhil_over_raw_median, self.valhil_over_raw_p99
+            "  valhil / raw: median {:.2} ({} the {TARGET_VALHIL_OVER_RAW} target), p99 {:.2} ({} the {TARGET_VALHIL_OVER_RAW_P99} target)",
+            self.valhil_over_raw_median,
+            verdict(self.valhil_over_raw_median, TARGET_VALHIL_OVER_RAW),
+            self.valhil_over_raw_p99,
+            verdict(self.valhil_over_raw_p99, TARGET_VALHIL_OVER_RAW_P99),
+        );
+        let _ = writeln!(
+            s,
+            "  of which the settings (raw, valhil settings / raw): median {:.2}; the layer \
+             (valhil / raw, valhil settings): median {:.2}",
+            self.settings_over_raw_median, self.valhil_over_settings_median
         );
         let _ = writeln!(
             s,
@@ -301,7 +332,7 @@ struct PeerSpec {
     timeout_ms: u64,
 }
 
-/// Bare iceoryx2 ports with default service settings.
+/// Bare iceoryx2 ports: with default service settings, or with valhil's.
 struct RawPorts {
     publisher: Publisher<Flavour, StateEstimate, ()>,
     subscriber: Subscriber<Flavour, StateEstimate, ()>,
@@ -310,7 +341,14 @@ struct RawPorts {
     _node: Node<Flavour>,
 }
 
-fn raw_ports(domain: &str, publish: &str, subscribe: &str) -> Result<RawPorts, BenchIpcError> {
+/// The bare ports on `publish` and `subscribe`; `valhil_settings`: the services, the
+/// subscriber's buffer and the publisher's loans as valhil's `state` stream has them.
+fn raw_ports(
+    domain: &str,
+    publish: &str,
+    subscribe: &str,
+    valhil_settings: bool,
+) -> Result<RawPorts, BenchIpcError> {
     let err = |service: &str, what: String| BenchIpcError::Raw {
         service: service.to_string(),
         what,
@@ -323,19 +361,36 @@ fn raw_ports(domain: &str, publish: &str, subscribe: &str) -> Result<RawPorts, B
         .map_err(|e| err(publish, format!("creating the node: {e}")))?;
     let open = |name: &str| {
         let sn = ServiceName::new(name).map_err(|e| err(name, format!("{e:?}")))?;
-        node.service_builder(&sn)
-            .publish_subscribe::<StateEstimate>()
+        let builder = node
+            .service_builder(&sn)
+            .publish_subscribe::<StateEstimate>();
+        let builder = if valhil_settings {
+            stream_settings(builder, Stream::State)
+        } else {
+            builder
+        };
+        builder
             .open_or_create()
             .map_err(|e| err(name, format!("opening: {e}")))
     };
     let pub_service = open(publish)?;
     let sub_service = open(subscribe)?;
-    let subscriber = sub_service
-        .subscriber_builder()
+    let subscriber = sub_service.subscriber_builder();
+    let subscriber = if valhil_settings {
+        subscriber.buffer_size(1)
+    } else {
+        subscriber
+    };
+    let subscriber = subscriber
         .create()
         .map_err(|e| err(subscribe, format!("creating the subscriber: {e}")))?;
-    let publisher = pub_service
-        .publisher_builder()
+    let publisher = pub_service.publisher_builder();
+    let publisher = if valhil_settings {
+        publisher.max_loaned_samples(MAX_LOANED_SAMPLES)
+    } else {
+        publisher
+    };
+    let publisher = publisher
         .create()
         .map_err(|e| err(publish, format!("creating the publisher: {e}")))?;
     Ok(RawPorts {
@@ -426,6 +481,7 @@ fn echo_gone() -> BenchIpcError {
 /// The driver's side of every transport.
 struct Driver {
     raw: RawPorts,
+    raw_settings: RawPorts,
     valhil_out: SamplePublisher<StateEstimate>,
     valhil_in: SampleSubscriber<StateEstimate>,
     udp: UdpSocket,
@@ -446,9 +502,13 @@ impl Driver {
         let timeout = self.timeout;
         let t0 = now_ns();
         match t {
-            Transport::RawIceoryx2 => {
-                self.raw.send(ping_sample(seq))?;
-                let raw = &self.raw;
+            Transport::RawIceoryx2 | Transport::RawValhilSettings => {
+                let raw = if t == Transport::RawIceoryx2 {
+                    &self.raw
+                } else {
+                    &self.raw_settings
+                };
+                raw.send(ping_sample(seq))?;
                 spin(timeout, "raw iceoryx2 pong", || {
                     Ok(raw.try_receive()?.filter(|s| s.sequence == seq))
                 })?;
@@ -566,8 +626,15 @@ pub fn bench_ipc_with_peer(
         &ping_prefix,
         &raw_name(&ping_prefix, "raw-ping"),
         &raw_name(&ping_prefix, "raw-pong"),
+        false,
     )?;
-    let valhil_in = pong_set.subscriber::<StateEstimate>(Stream::State)?;
+    let raw_settings = raw_ports(
+        &ping_prefix,
+        &raw_name(&ping_prefix, "rawset-ping"),
+        &raw_name(&ping_prefix, "rawset-pong"),
+        true,
+    )?;
+    let valhil_in = pong_set.newest_subscriber::<StateEstimate>(Stream::State)?;
     let valhil_out = ping_set.publisher::<StateEstimate>(Stream::State)?;
     let udp = loopback_socket()?;
     let control = loopback_socket()?;
@@ -591,6 +658,7 @@ pub fn bench_ipc_with_peer(
 
     let mut driver = Driver {
         raw,
+        raw_settings,
         valhil_out,
         valhil_in,
         udp,
@@ -629,8 +697,9 @@ pub fn bench_ipc_with_peer(
     }
 
     let median = |t: Transport| series.iter().find(|s| s.transport == t).copied();
-    let (Some(raw), Some(valhil), Some(udp)) = (
+    let (Some(raw), Some(settings), Some(valhil), Some(udp)) = (
         median(Transport::RawIceoryx2),
+        median(Transport::RawValhilSettings),
         median(Transport::Valhil),
         median(Transport::Udp),
     ) else {
@@ -642,6 +711,8 @@ pub fn bench_ipc_with_peer(
         payload_bytes: PAYLOAD_BYTES,
         valhil_over_raw_median: ratio(valhil.median_ns, raw.median_ns),
         valhil_over_raw_p99: ratio(valhil.p99_ns, raw.p99_ns),
+        settings_over_raw_median: ratio(settings.median_ns, raw.median_ns),
+        valhil_over_settings_median: ratio(valhil.median_ns, settings.median_ns),
         udp_over_valhil_median: ratio(udp.median_ns, valhil.median_ns),
         series,
         method: format!(
@@ -740,8 +811,15 @@ fn serve_peer(spec: &str) -> Result<(), BenchIpcError> {
         &spec.ping_prefix,
         &raw_name(&spec.ping_prefix, "raw-pong"),
         &raw_name(&spec.ping_prefix, "raw-ping"),
+        false,
     )?;
-    let mut valhil_in = ping_set.subscriber::<StateEstimate>(Stream::State)?;
+    let raw_settings = raw_ports(
+        &spec.ping_prefix,
+        &raw_name(&spec.ping_prefix, "rawset-pong"),
+        &raw_name(&spec.ping_prefix, "rawset-ping"),
+        true,
+    )?;
+    let mut valhil_in = ping_set.newest_subscriber::<StateEstimate>(Stream::State)?;
     let valhil_out = pong_set.publisher::<StateEstimate>(Stream::State)?;
     let udp = loopback_socket()?;
     let control = loopback_socket()?;
@@ -775,6 +853,10 @@ fn serve_peer(spec: &str) -> Result<(), BenchIpcError> {
                 Transport::RawIceoryx2 => {
                     let s = spin(timeout, "raw iceoryx2 ping", || raw.try_receive())?;
                     raw.send(s)?;
+                }
+                Transport::RawValhilSettings => {
+                    let s = spin(timeout, "raw iceoryx2 ping", || raw_settings.try_receive())?;
+                    raw_settings.send(s)?;
                 }
                 Transport::Valhil => {
                     let s = spin(timeout, "valhil ping", || Ok(valhil_in.latest()?))?;

@@ -377,16 +377,29 @@ fn events_from_several_publishers_all_reach_the_logger() {
 }
 
 #[test]
-fn late_joiner_gets_the_newest_state_from_history() {
+fn late_joiner_gets_the_newest_health_from_history_and_only_fresh_state() {
     let p = prefix("history");
     let s = set(&p, "history");
-    let mut publisher = s.publisher::<StateEstimate>(Stream::State).unwrap();
+    let mut health = s
+        .publisher::<LoopHealth>(Stream::Health(NodeId::Control))
+        .unwrap();
+    let mut state = s.publisher::<StateEstimate>(Stream::State).unwrap();
     for _ in 0..3 {
-        publisher.publish_stamped(StateEstimate::default()).unwrap();
+        health.publish_stamped(LoopHealth::default()).unwrap();
+        state.publish_stamped(StateEstimate::default()).unwrap();
     }
-    let mut late = s.subscriber::<StateEstimate>(Stream::State).unwrap();
-    publisher.update_connections().unwrap();
-    assert_eq!(late.latest().unwrap().map(|s| s.sequence), Some(2));
+    let mut late_health = s
+        .subscriber::<LoopHealth>(Stream::Health(NodeId::Control))
+        .unwrap();
+    let mut late_state = s.subscriber::<StateEstimate>(Stream::State).unwrap();
+    health.update_connections().unwrap();
+    state.update_connections().unwrap();
+    assert_eq!(late_health.latest().unwrap().map(|s| s.sequence), Some(2));
+    // The data path keeps no history: nothing from before the subscriber joined, then the
+    // next sample.
+    assert_eq!(late_state.latest().unwrap(), None);
+    state.publish_stamped(StateEstimate::default()).unwrap();
+    assert_eq!(late_state.latest().unwrap().map(|s| s.sequence), Some(3));
 }
 
 #[test]
@@ -599,16 +612,25 @@ fn bench_ipc_measures_every_transport() {
         ..BenchIpcConfig::default()
     };
     let report = bench_ipc_with_peer(peer, &cfg).expect("bench");
-    assert_eq!(report.series.len(), 4);
+    assert_eq!(report.series.len(), Transport::ALL.len());
     for t in Transport::ALL {
         let s = report.get(t).unwrap();
         assert_eq!(s.samples, 200, "{t:?}");
         assert!(s.min_ns <= s.median_ns && s.median_ns <= s.p99_ns && s.p99_ns <= s.max_ns);
     }
     assert!(report.valhil_over_raw_median > 0.0 && report.udp_over_valhil_median > 0.0);
+    // The split multiplies back to the whole (each ratio is of the medians).
+    let split = report.settings_over_raw_median * report.valhil_over_settings_median;
+    assert!(
+        (split - report.valhil_over_raw_median).abs() < 1e-9 * split.max(1.0),
+        "{report:?}"
+    );
     let text = report.render();
     assert!(
-        text.contains("valhil / raw") && text.contains("half the round trip"),
+        text.contains("valhil / raw")
+            && text.contains("half the round trip")
+            && text.contains("raw, valhil settings")
+            && text.contains("of which the settings"),
         "{text}"
     );
     assert!(

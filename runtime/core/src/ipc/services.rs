@@ -39,15 +39,21 @@
 //!
 //! | stream | publishers | history | sample |
 //! |---|---|---|---|
-//! | `state`, `setpoint`, `command`, `feedback`, `truth`, `health/<node>` | 1 | 1 | see [`Stream::kind`] |
+//! | `state`, `setpoint`, `command`, `feedback`, `truth` (the data path) | 1 | [`DATA_PATH_HISTORY`] (0) | see [`Stream::kind`] |
+//! | `health/<node>`, `status`, `faults` | 1 | [`STREAM_HISTORY`] (1) | see [`Stream::kind`] |
+//! | `operator` | [`MAX_EVENT_PUBLISHERS`] | [`STREAM_HISTORY`] (1) | [`OperatorCommand`](crate::ipc::samples::OperatorCommand) |
 //! | `events` | [`MAX_EVENT_PUBLISHERS`] | [`EVENT_HISTORY`] | [`Event`](crate::ipc::samples::Event) |
 //!
 //! Every service supports [`MAX_SUBSCRIBERS`] subscribers (for instance control and the logger
 //! on `state`) and [`MAX_NODES`] nodes. Single-producer streams allow exactly one publisher at
-//! a time, so a second estimator publishing `state` is refused instead of interleaving. The
+//! a time, so a second estimator publishing `state` is refused instead of interleaving. A
 //! history of 1 hands a late joiner the newest sample as soon as the publisher next sends (or
 //! calls [`SamplePublisher::update_connections`]); the events history lets a late logger see the
-//! start-up events.
+//! start-up events. The data-path streams keep none: they come at 200 Hz to 1 kHz, so a late
+//! joiner has a fresh sample within milliseconds, and keeping one cost every send on the
+//! sensor-to-ESC path a history update (`valhil bench ipc`'s settings series measured 1.03 to
+//! 1.08 times bare iceoryx2 with it, 1.00 to 1.01 without); a node that restarts also cannot be
+//! handed an old sample, a command above all, from before it started.
 //!
 //! Subscribers buffer [`DEFAULT_SUBSCRIBER_BUFFER`] samples (configurable up to
 //! [`MAX_SUBSCRIBER_BUFFER`] with [`ServiceSetBuilder::subscriber_buffer`]): at 1 kHz that is
@@ -133,7 +139,9 @@ pub const MAX_EVENT_PUBLISHERS: usize = 16;
 pub const MAX_WAKE_PORTS: usize = 8;
 /// History of the `events` stream.
 pub const EVENT_HISTORY: usize = 32;
-/// History of the other streams.
+/// History of the data-path streams (`state`, `setpoint`, `command`, `feedback`, `truth`).
+pub const DATA_PATH_HISTORY: usize = 0;
+/// History of the other streams (but `events`).
 pub const STREAM_HISTORY: usize = 1;
 /// Samples a publisher may hold on loan at once.
 pub const MAX_LOANED_SAMPLES: usize = 2;
@@ -216,6 +224,9 @@ impl Stream {
     pub fn history(self) -> usize {
         match self {
             Self::Events => EVENT_HISTORY,
+            Self::State | Self::Setpoint | Self::Command | Self::Feedback | Self::Truth => {
+                DATA_PATH_HISTORY
+            }
             _ => STREAM_HISTORY,
         }
     }
@@ -513,19 +524,12 @@ impl ServiceSet {
         };
         let name =
             ServiceName::new(&service).map_err(|e| err(format!("invalid service name: {e:?}")))?;
-        let factory = self
-            .node()
-            .service_builder(&name)
-            .publish_subscribe::<T>()
-            .max_publishers(stream.max_publishers())
-            .max_subscribers(MAX_SUBSCRIBERS)
-            .max_nodes(MAX_NODES)
-            .history_size(stream.history())
-            .subscriber_max_buffer_size(MAX_SUBSCRIBER_BUFFER)
-            .subscriber_max_borrowed_samples(1)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| err(format!("opening the publish-subscribe service: {e}")))?;
+        let factory = stream_settings(
+            self.node().service_builder(&name).publish_subscribe::<T>(),
+            stream,
+        )
+        .open_or_create()
+        .map_err(|e| err(format!("opening the publish-subscribe service: {e}")))?;
         Ok((service, factory))
     }
 
@@ -557,10 +561,51 @@ impl ServiceSet {
         &self,
         stream: Stream,
     ) -> Result<SampleSubscriber<T>, ServiceError> {
+        self.subscriber_of(stream, self.subscriber_buffer, false)
+    }
+
+    /// A subscriber of `T` on `stream` that holds only the newest sample, for a consumer that
+    /// reads [`latest`](SampleSubscriber::latest) at its tick (the control and actuators
+    /// loops): a new sample displaces the one waiting, so `latest` takes one sample off the
+    /// queue instead of draining it and then seeing it empty, one shared-memory receive less
+    /// per sample on the sensor-to-ESC path. The samples displaced are counted as
+    /// [`skipped`](SubscriberStats::skipped), not lost: a newest-only reader cannot tell them
+    /// apart, and would have skipped them anyway.
+    ///
+    /// ```
+    /// use valhil_core::ipc::samples::{Sample, StateEstimate};
+    /// use valhil_core::ipc::services::{ServiceSet, Stream};
+    ///
+    /// # fn main() -> Result<(), valhil_core::ipc::services::ServiceError> {
+    /// # let prefix = format!("docnewest{}", std::process::id());
+    /// let set = ServiceSet::builder().prefix(&prefix).build()?;
+    /// let mut out = set.publisher::<StateEstimate>(Stream::State)?;
+    /// let mut newest = set.newest_subscriber::<StateEstimate>(Stream::State)?;
+    /// for _ in 0..3 {
+    ///     out.publish_stamped(StateEstimate::default())?;
+    /// }
+    /// assert_eq!(newest.latest()?.map(|s| s.sequence()), Some(2));
+    /// assert_eq!(newest.latest()?, None);
+    /// # Ok(())
+    /// # }
+    /// ```
+    pub fn newest_subscriber<T: Sample>(
+        &self,
+        stream: Stream,
+    ) -> Result<SampleSubscriber<T>, ServiceError> {
+        self.subscriber_of(stream, 1, true)
+    }
+
+    fn subscriber_of<T: Sample>(
+        &self,
+        stream: Stream,
+        buffer: usize,
+        newest_only: bool,
+    ) -> Result<SampleSubscriber<T>, ServiceError> {
         let (service, factory) = self.open::<T>(stream)?;
         let subscriber = factory
             .subscriber_builder()
-            .buffer_size(self.subscriber_buffer)
+            .buffer_size(buffer)
             .create()
             .map_err(|e| ServiceError::Service {
                 service: service.clone(),
@@ -573,6 +618,7 @@ impl ServiceSet {
             last_sequence: SequenceTable::new(MAX_TRACKED_PUBLISHERS),
             last: None,
             stats: SubscriberStats::default(),
+            newest_only,
         })
     }
 
@@ -659,6 +705,23 @@ impl Drop for ServiceSet {
         drop(self.node.take());
         super::clean::remove_counter_if_unused(&self.config);
     }
+}
+
+/// The iceoryx2 settings of `stream`'s publish-subscribe service, applied to `builder`: what
+/// [`ServiceSet`] opens every stream with (`valhil bench ipc` opens a bare iceoryx2 service
+/// with them, to tell the cost of the settings from the cost of this layer).
+pub fn stream_settings<T: fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+    builder: iceoryx2::service::builder::publish_subscribe::Builder<T, (), Flavour>,
+    stream: Stream,
+) -> iceoryx2::service::builder::publish_subscribe::Builder<T, (), Flavour> {
+    builder
+        .max_publishers(stream.max_publishers())
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+        .history_size(stream.history())
+        .subscriber_max_buffer_size(MAX_SUBSCRIBER_BUFFER)
+        .subscriber_max_borrowed_samples(1)
+        .enable_safe_overflow(true)
 }
 
 /// Publishes samples of type `T` on one stream (see [`ServiceSet::publisher`]).
@@ -844,7 +907,8 @@ pub struct SubscriberStats {
     /// Samples that never arrived: gaps in a publisher's sequence numbers (a full buffer
     /// overwrote them, or the publisher skipped them).
     pub lost: u64,
-    /// Samples [`SampleSubscriber::latest`] took off the queue but discarded for a newer one.
+    /// Samples [`SampleSubscriber::latest`] took off the queue but discarded for a newer one,
+    /// or, on a [`ServiceSet::newest_subscriber`], that a newer one displaced in the queue.
     pub skipped: u64,
 }
 
@@ -858,6 +922,8 @@ pub struct SampleSubscriber<T: Sample> {
     last_sequence: SequenceTable<u128>,
     last: Option<T>,
     stats: SubscriberStats,
+    /// A [`ServiceSet::newest_subscriber`]: a buffer of one sample.
+    newest_only: bool,
 }
 
 impl<T: Sample> fmt::Debug for SampleSubscriber<T> {
@@ -904,7 +970,11 @@ impl<T: Sample> SampleSubscriber<T> {
         let seq = value.sequence();
         // The drivers' one rule: modulo 2^64, a step back is a restarted publisher; bounded.
         let gap = self.last_sequence.observe(origin, seq);
-        self.stats.lost = self.stats.lost.saturating_add(gap);
+        if self.newest_only {
+            self.stats.skipped = self.stats.skipped.saturating_add(gap);
+        } else {
+            self.stats.lost = self.stats.lost.saturating_add(gap);
+        }
         self.stats.received += 1;
         self.last = Some(value);
         Ok(Some(value))
@@ -914,6 +984,10 @@ impl<T: Sample> SampleSubscriber<T> {
     /// since the last call: a consumer reads the newest sample at its own tick, and a slow or
     /// dead producer never blocks it (check the sample's `timestamp_ns` for staleness).
     pub fn latest(&mut self) -> Result<Option<T>, ServiceError> {
+        if self.newest_only {
+            // The queue holds at most the newest sample.
+            return self.next();
+        }
         let mut newest = None;
         while let Some(s) = self.next()? {
             if newest.replace(s).is_some() {
@@ -952,6 +1026,37 @@ mod tests {
         assert!(validate_prefix(&"x".repeat(MAX_PREFIX_LEN)).is_ok());
         assert!(validate_prefix(&"x".repeat(MAX_PREFIX_LEN + 1)).is_err());
         assert!(validate_prefix("").is_err());
+    }
+
+    #[test]
+    fn a_newest_subscriber_takes_one_sample_and_counts_the_displaced_as_skipped() {
+        let prefix = format!("unit-newest-{}", std::process::id());
+        let set = ServiceSet::builder().prefix(&prefix).build().unwrap();
+        let mut out = set.publisher::<StateEstimate>(Stream::State).unwrap();
+        let mut newest = set
+            .newest_subscriber::<StateEstimate>(Stream::State)
+            .unwrap();
+        let mut every = set.subscriber::<StateEstimate>(Stream::State).unwrap();
+        // The first sample makes the publisher known (its sequence is where counting starts).
+        out.publish_stamped(StateEstimate::default()).unwrap();
+        assert_eq!(newest.latest().unwrap().map(|s| s.sequence), Some(0));
+        assert_eq!(every.latest().unwrap().map(|s| s.sequence), Some(0));
+        for _ in 0..4 {
+            out.publish_stamped(StateEstimate::default()).unwrap();
+        }
+        assert_eq!(newest.latest().unwrap().map(|s| s.sequence), Some(4));
+        assert_eq!(newest.latest().unwrap(), None);
+        let n = newest.stats();
+        assert_eq!((n.received, n.skipped, n.lost), (2, 3, 0), "{n:?}");
+        // The buffered subscriber drained all four to find the same newest one.
+        assert_eq!(every.latest().unwrap().map(|s| s.sequence), Some(4));
+        let e = every.stats();
+        assert_eq!((e.received, e.skipped, e.lost), (5, 3, 0), "{e:?}");
+        // One more: both see it, and nothing was skipped for it.
+        out.publish_stamped(StateEstimate::default()).unwrap();
+        assert_eq!(newest.latest().unwrap().map(|s| s.sequence), Some(5));
+        assert_eq!(newest.stats().skipped, 3);
+        assert_eq!(newest.last().map(|s| s.sequence), Some(5));
     }
 
     #[test]

@@ -322,8 +322,8 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
     };
     let s = &ctx.services;
     let ports = ControlPorts {
-        state: s.subscriber::<StateEstimate>(Stream::State)?,
-        feedback: s.subscriber::<ActuatorFeedback>(Stream::Feedback)?,
+        state: s.newest_subscriber::<StateEstimate>(Stream::State)?,
+        feedback: s.newest_subscriber::<ActuatorFeedback>(Stream::Feedback)?,
         command: s.publisher::<ActuatorCommand>(Stream::Command)?,
         setpoint: s.publisher::<SetpointSample>(Stream::Setpoint)?,
         journal,

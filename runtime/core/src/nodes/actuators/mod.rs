@@ -360,10 +360,10 @@ pub fn open(
     let bus = ctx.bus()?;
     let s = &ctx.services;
     let ports = ActuatorsPorts {
-        command: s.subscriber::<ActuatorCommand>(Stream::Command)?,
+        command: s.newest_subscriber::<ActuatorCommand>(Stream::Command)?,
         operator: s.subscriber::<OperatorCommand>(Stream::Operator)?,
         feedback: s.publisher::<ActuatorFeedback>(Stream::Feedback)?,
-        state: s.subscriber::<StateEstimate>(Stream::State)?,
+        state: s.newest_subscriber::<StateEstimate>(Stream::State)?,
         waiter: match schedule_of(cfg, NodeName::Actuators) {
             Schedule::Triggered => Some(s.waiter(Stream::Command)?),
             Schedule::Timer => None,
