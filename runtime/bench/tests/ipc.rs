@@ -400,6 +400,17 @@ fn late_joiner_gets_the_newest_health_from_history_and_only_fresh_state() {
     assert_eq!(late_state.latest().unwrap(), None);
     state.publish_stamped(StateEstimate::default()).unwrap();
     assert_eq!(late_state.latest().unwrap().map(|s| s.sequence), Some(3));
+    // Nor the operator's requests: an arm sent before a node started never reaches it.
+    let mut operator = s.publisher::<OperatorCommand>(Stream::Operator).unwrap();
+    operator
+        .publish_stamped(OperatorCommand {
+            command: OperatorCode::Arm.code(),
+            ..OperatorCommand::default()
+        })
+        .unwrap();
+    let mut late_operator = s.subscriber::<OperatorCommand>(Stream::Operator).unwrap();
+    operator.update_connections().unwrap();
+    assert_eq!(late_operator.drain(|_| {}).unwrap(), 0);
 }
 
 #[test]

@@ -41,7 +41,7 @@
 //! |---|---|---|---|
 //! | `state`, `setpoint`, `command`, `feedback`, `truth` (the data path) | 1 | [`DATA_PATH_HISTORY`] (0) | see [`Stream::kind`] |
 //! | `health/<node>`, `status`, `faults` | 1 | [`STREAM_HISTORY`] (1) | see [`Stream::kind`] |
-//! | `operator` | [`MAX_EVENT_PUBLISHERS`] | [`STREAM_HISTORY`] (1) | [`OperatorCommand`](crate::ipc::samples::OperatorCommand) |
+//! | `operator` | [`MAX_EVENT_PUBLISHERS`] | 0: a request is never replayed to a late joiner | [`OperatorCommand`](crate::ipc::samples::OperatorCommand) |
 //! | `events` | [`MAX_EVENT_PUBLISHERS`] | [`EVENT_HISTORY`] | [`Event`](crate::ipc::samples::Event) |
 //!
 //! Every service supports [`MAX_SUBSCRIBERS`] subscribers (for instance control and the logger
@@ -141,7 +141,7 @@ pub const MAX_WAKE_PORTS: usize = 8;
 pub const EVENT_HISTORY: usize = 32;
 /// History of the data-path streams (`state`, `setpoint`, `command`, `feedback`, `truth`).
 pub const DATA_PATH_HISTORY: usize = 0;
-/// History of the other streams (but `events`).
+/// History of the other streams (but `events` and `operator`).
 pub const STREAM_HISTORY: usize = 1;
 /// Samples a publisher may hold on loan at once.
 pub const MAX_LOANED_SAMPLES: usize = 2;
@@ -227,6 +227,9 @@ impl Stream {
             Self::State | Self::Setpoint | Self::Command | Self::Feedback | Self::Truth => {
                 DATA_PATH_HISTORY
             }
+            // A request is acted on when it is sent, never handed to a node that starts later
+            // (a restarted actuators node armed by an arm request from before it started).
+            Self::Operator => 0,
             _ => STREAM_HISTORY,
         }
     }

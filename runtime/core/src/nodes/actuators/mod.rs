@@ -29,6 +29,11 @@ use tic::{TIC_FAILURES_FOR_FAULT, TicLink, TicThread};
 /// ESCs get this long after the start to report before a missing status counts as lost (ns).
 pub const ESC_GRACE_NS: u64 = 1_000_000_000;
 
+/// The oldest operator arm request the actuators act on (ns, by its `timestamp_ns` on
+/// CLOCK_MONOTONIC): `valhil arm` sends its request again every 200 ms until it is confirmed,
+/// so a request older than this was queued while nobody could act on it.
+pub const OPERATOR_ARM_MAX_AGE_NS: u64 = 1_000_000_000;
+
 /// Refused foreign commands are reported at most this often (ns).
 const FOREIGN_REPORT_NS: u64 = 1_000_000_000;
 
@@ -135,11 +140,32 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
                 &format!("actuators Tic thread: {msg}"),
             );
         }
+        // The operator's requests in the order they were sent: the last one wins, so an arm
+        // followed by a disarm within one tick leaves the vehicle disarmed. A disarm always
+        // acts; an arm request older than OPERATOR_ARM_MAX_AGE_NS (queued while this node was
+        // stopped, say) is refused, with the reason: arming is asked for now, not replayed.
         let mut operator_arm = false;
         for op in &input.operator {
             match op.kind() {
-                Some(OperatorCode::Arm) => operator_arm = true,
+                Some(OperatorCode::Arm) => {
+                    let age_ns = now.saturating_sub(op.timestamp_ns);
+                    if age_ns > OPERATOR_ARM_MAX_AGE_NS {
+                        operator_arm = false;
+                        events.event(
+                            EventLevel::Warn,
+                            EventCode::ArmRefused,
+                            &format!(
+                                "arming refused: the request is {:.1} s old (more than {:.1} s): ask again",
+                                age_ns as f64 / 1e9,
+                                OPERATOR_ARM_MAX_AGE_NS as f64 / 1e9
+                            ),
+                        );
+                    } else {
+                        operator_arm = true;
+                    }
+                }
                 Some(OperatorCode::Disarm) => {
+                    operator_arm = false;
                     self.auto_arm_pending = false;
                     self.safety.disarm();
                 }
@@ -473,7 +499,7 @@ mod tests {
             }
             let state = b.state();
             b.tick(ActuatorsInput {
-                operator: arm(),
+                operator: vec![request(OperatorCode::Arm, b.now())],
                 state: Some(state),
                 ..ActuatorsInput::default()
             });
@@ -523,11 +549,13 @@ mod tests {
         }
     }
 
-    fn arm() -> Vec<OperatorCommand> {
-        vec![OperatorCommand {
-            command: OperatorCode::Arm.code(),
+    /// An operator request sent at `sent_ns`.
+    fn request(code: OperatorCode, sent_ns: u64) -> OperatorCommand {
+        OperatorCommand {
+            timestamp_ns: sent_ns,
+            command: code.code(),
             ..OperatorCommand::default()
-        }]
+        }
     }
 
     /// With a test-double bus and Tic boards, no process and no iceoryx2: an arming request
@@ -539,7 +567,7 @@ mod tests {
         // Before any ESC status: refused, with the reason.
         let state = b.state();
         let fb = b.tick(ActuatorsInput {
-            operator: arm(),
+            operator: vec![request(OperatorCode::Arm, b.now())],
             command: None,
             state: Some(state),
         });
@@ -566,7 +594,7 @@ mod tests {
         let armed_at = b.now();
         let state = b.state();
         b.tick(ActuatorsInput {
-            operator: arm(),
+            operator: vec![request(OperatorCode::Arm, b.now())],
             command: Some(old),
             state: Some(state),
         });
@@ -633,7 +661,7 @@ mod tests {
         }
         let state = b.state();
         b.tick(ActuatorsInput {
-            operator: arm(),
+            operator: vec![request(OperatorCode::Arm, b.now())],
             state: Some(state),
             ..ActuatorsInput::default()
         });
@@ -666,6 +694,92 @@ mod tests {
             sent >= 10,
             "the ESC driver sends at 400 Hz: {sent} of 20 ticks"
         );
+    }
+
+    /// A bench whose ESCs have reported for 100 ms, disarmed.
+    fn ready() -> Bench {
+        let mut b = Bench::new();
+        for _ in 0..40 {
+            let state = b.state();
+            b.tick(ActuatorsInput {
+                state: Some(state),
+                ..ActuatorsInput::default()
+            });
+        }
+        b
+    }
+
+    /// The operator's requests in one tick act in the order sent, the last one winning: an
+    /// arm then a disarm (a request replayed to a restarted node, then the operator's disarm)
+    /// leaves the vehicle disarmed; a disarm then an arm arms it.
+    #[test]
+    fn the_last_operator_request_of_a_tick_wins() {
+        let mut b = ready();
+        let (now, state) = (b.now(), b.state());
+        let fb = b.tick(ActuatorsInput {
+            operator: vec![
+                request(OperatorCode::Arm, now),
+                request(OperatorCode::Disarm, now),
+            ],
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(fb.armed, 0, "{:?}", b.events);
+        assert_eq!(b.events_with(EventCode::Armed), 0);
+        let (now, state) = (b.now(), b.state());
+        let fb = b.tick(ActuatorsInput {
+            operator: vec![
+                request(OperatorCode::Disarm, now),
+                request(OperatorCode::Arm, now),
+            ],
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(fb.armed, 1, "{:?}", b.events);
+    }
+
+    /// An arm request older than OPERATOR_ARM_MAX_AGE_NS (queued while the node could not act)
+    /// is refused with its age; a fresh one arms; a stale disarm still disarms.
+    #[test]
+    fn a_stale_arm_request_is_refused_and_a_stale_disarm_still_disarms() {
+        let mut b = ready();
+        let (now, state) = (b.now(), b.state());
+        let fb = b.tick(ActuatorsInput {
+            operator: vec![request(
+                OperatorCode::Arm,
+                now - OPERATOR_ARM_MAX_AGE_NS - 100_000_000,
+            )],
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(fb.armed, 0);
+        let refusal = b
+            .events
+            .iter()
+            .find(|e| e.1 == EventCode::ArmRefused)
+            .unwrap_or_else(|| panic!("a refusal: {:?}", b.events));
+        assert!(
+            refusal.2.contains("1.1 s old") && refusal.2.starts_with("arming refused"),
+            "{refusal:?}"
+        );
+        // Just inside the limit: armed.
+        let (now, state) = (b.now(), b.state());
+        let fb = b.tick(ActuatorsInput {
+            operator: vec![request(OperatorCode::Arm, now - OPERATOR_ARM_MAX_AGE_NS)],
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(fb.armed, 1, "{:?}", b.events);
+        let (now, state) = (b.now(), b.state());
+        let fb = b.tick(ActuatorsInput {
+            operator: vec![request(
+                OperatorCode::Disarm,
+                now - OPERATOR_ARM_MAX_AGE_NS - 1,
+            )],
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(fb.armed, 0);
     }
 
     /// A command the ESC driver's 400 Hz rate limit defers (a tick that came early) is not
