@@ -92,9 +92,29 @@ pub struct RunView {
     pub events: VecDeque<EventLine>,
     /// Samples fed so far (all streams).
     pub samples: u64,
-    latencies_ns: VecDeque<u64>,
-    sensor_to_esc_ns: VecDeque<u64>,
+    state_to_command: LatencyWindow,
+    sensor_to_esc: LatencyWindow,
     last_source_ns: u64,
+}
+
+/// The newest [`LATENCY_WINDOW`] latencies of one kind (ns).
+#[derive(Debug, Clone, Default)]
+struct LatencyWindow(VecDeque<u64>);
+
+impl LatencyWindow {
+    fn push(&mut self, ns: u64) {
+        if self.0.len() == LATENCY_WINDOW {
+            self.0.pop_front();
+        }
+        self.0.push_back(ns);
+    }
+
+    /// Median and p99 (µs); `None` when empty.
+    fn median_p99_us(&self) -> Option<(f64, f64)> {
+        let mut v: Vec<u64> = self.0.iter().copied().collect();
+        let s = Summary::of(&mut v)?;
+        Some((s.median as f64 / 1e3, s.p99 as f64 / 1e3))
+    }
 }
 
 impl RunView {
@@ -118,8 +138,8 @@ impl RunView {
             last_failsafe: None,
             events: VecDeque::new(),
             samples: 0,
-            latencies_ns: VecDeque::new(),
-            sensor_to_esc_ns: VecDeque::new(),
+            state_to_command: LatencyWindow::default(),
+            sensor_to_esc: LatencyWindow::default(),
             last_source_ns: 0,
         }
     }
@@ -171,11 +191,8 @@ impl RunView {
     pub fn on_command(&mut self, c: &ActuatorCommand) {
         self.samples += 1;
         if c.state_timestamp_ns > 0 && c.timestamp_ns >= c.state_timestamp_ns {
-            if self.latencies_ns.len() == LATENCY_WINDOW {
-                self.latencies_ns.pop_front();
-            }
-            self.latencies_ns
-                .push_back(c.timestamp_ns - c.state_timestamp_ns);
+            self.state_to_command
+                .push(c.timestamp_ns - c.state_timestamp_ns);
         }
         self.command = Some(*c);
     }
@@ -189,10 +206,7 @@ impl RunView {
             && f.esc_command_source_ns != self.last_source_ns
         {
             self.last_source_ns = f.esc_command_source_ns;
-            if self.sensor_to_esc_ns.len() == LATENCY_WINDOW {
-                self.sensor_to_esc_ns.pop_front();
-            }
-            self.sensor_to_esc_ns.push_back(ns);
+            self.sensor_to_esc.push(ns);
         }
         self.feedback = Some(*f);
     }
@@ -233,16 +247,12 @@ impl RunView {
 
     /// Median and p99 of the newest state-to-command latencies (µs).
     pub fn state_to_command_us(&self) -> Option<(f64, f64)> {
-        let mut v: Vec<u64> = self.latencies_ns.iter().copied().collect();
-        let s = Summary::of(&mut v)?;
-        Some((s.median as f64 / 1e3, s.p99 as f64 / 1e3))
+        self.state_to_command.median_p99_us()
     }
 
     /// Median and p99 of the newest sensor-frame-to-ESC-command latencies (µs).
     pub fn sensor_to_esc_us(&self) -> Option<(f64, f64)> {
-        let mut v: Vec<u64> = self.sensor_to_esc_ns.iter().copied().collect();
-        let s = Summary::of(&mut v)?;
-        Some((s.median as f64 / 1e3, s.p99 as f64 / 1e3))
+        self.sensor_to_esc.median_p99_us()
     }
 
     /// Whether node row `i` has had no health sample for [`SILENT_AFTER_NS`] at `now_ns`

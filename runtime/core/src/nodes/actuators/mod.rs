@@ -486,9 +486,9 @@ mod tests {
             }
         }
 
-        /// A bench whose ESCs have reported for 100 ms (40 ticks with a fresh state), then
-        /// armed by the operator.
-        fn armed() -> Self {
+        /// A bench whose ESCs have reported for 100 ms (40 ticks with a fresh state),
+        /// disarmed.
+        fn ready() -> Self {
             let mut b = Self::new();
             for _ in 0..40 {
                 let state = b.state();
@@ -497,6 +497,12 @@ mod tests {
                     ..ActuatorsInput::default()
                 });
             }
+            b
+        }
+
+        /// A [`ready`](Self::ready) bench, then armed by the operator.
+        fn armed() -> Self {
+            let mut b = Self::ready();
             let state = b.state();
             b.tick(ActuatorsInput {
                 operator: vec![request(OperatorCode::Arm, b.now())],
@@ -696,25 +702,12 @@ mod tests {
         );
     }
 
-    /// A bench whose ESCs have reported for 100 ms, disarmed.
-    fn ready() -> Bench {
-        let mut b = Bench::new();
-        for _ in 0..40 {
-            let state = b.state();
-            b.tick(ActuatorsInput {
-                state: Some(state),
-                ..ActuatorsInput::default()
-            });
-        }
-        b
-    }
-
     /// The operator's requests in one tick act in the order sent, the last one winning: an
     /// arm then a disarm (a request replayed to a restarted node, then the operator's disarm)
     /// leaves the vehicle disarmed; a disarm then an arm arms it.
     #[test]
     fn the_last_operator_request_of_a_tick_wins() {
-        let mut b = ready();
+        let mut b = Bench::ready();
         let (now, state) = (b.now(), b.state());
         let fb = b.tick(ActuatorsInput {
             operator: vec![
@@ -742,7 +735,7 @@ mod tests {
     /// is refused with its age; a fresh one arms; a stale disarm still disarms.
     #[test]
     fn a_stale_arm_request_is_refused_and_a_stale_disarm_still_disarms() {
-        let mut b = ready();
+        let mut b = Bench::ready();
         let (now, state) = (b.now(), b.state());
         let fb = b.tick(ActuatorsInput {
             operator: vec![request(
