@@ -150,14 +150,15 @@ fn valhil_test_judges_scenarios_and_writes_junit() {
     let dir = scratch("faults-scenarios");
     let sc = dir.join("scen");
     std::fs::create_dir_all(&sc).unwrap();
-    // On the timers: there a bus-off is seen as a lost ESC first. On the triggered schedule of
-    // the bench config the command watchdog and the ESC timeout trip within a few ms of each
-    // other (no new AHRS frame: no new state, no command), so the reason would be a race.
-    let base = "[config.run]\npayload_kg = 0.5\nschedule = 'timer'\n[config.mission]\naltitude_m = 1.0\nwaypoints_m = [[0.0, 0.0]]\nhold_s = 1.0\n";
+    // One silent ESC: the failsafe has one possible reason. (A bus-off, used here before,
+    // also cuts the AHRS frames, so the command watchdog and the ESC timeout trip about 200 ms
+    // after it within a few ms of each other, on either schedule: a race, which once made
+    // this test fail with `command_timeout`.) At 1.5 s: after the actuators' 1 s ESC grace.
+    let base = "[config.run]\npayload_kg = 0.5\n[config.mission]\naltitude_m = 1.0\nwaypoints_m = [[0.0, 0.0]]\nhold_s = 1.0\n";
     std::fs::write(
-        sc.join("a-bus-off.toml"),
+        sc.join("a-esc-silent.toml"),
         format!(
-            "title = 'bus off from 1 s'\nduration_s = 3.0\n{base}[[faults]]\nkind = 'can_bus_off'\nat_s = 1.0\n\
+            "title = 'ESC 2 silent from 1.5 s'\nduration_s = 3.0\n{base}[[faults]]\nkind = 'esc_silent'\ntarget = 'esc2'\nat_s = 1.5\n\
              [expect]\nevents = ['fault_start']\nfailsafe = 'esc_lost'\nfailsafe_within_ms = 500\n"
         ),
     )
@@ -165,8 +166,8 @@ fn valhil_test_judges_scenarios_and_writes_junit() {
     std::fs::write(
         sc.join("b-weak.toml"),
         format!(
-            "title = 'expected to fail'\nknown_weakness = 'no failsafe on a bus-off (not true)'\nduration_s = 3.0\n{base}\
-             [[faults]]\nkind = 'can_bus_off'\nat_s = 1.0\n[expect]\nfailsafe = 'none'\n"
+            "title = 'expected to fail'\nknown_weakness = 'no failsafe on a silent ESC (not true)'\nduration_s = 3.0\n{base}\
+             [[faults]]\nkind = 'esc_silent'\ntarget = 'esc2'\nat_s = 1.5\n[expect]\nfailsafe = 'none'\n"
         ),
     )
     .unwrap();
@@ -189,7 +190,7 @@ fn valhil_test_judges_scenarios_and_writes_junit() {
         "{text}{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(text.contains("PASS  a-bus-off"), "{text}");
+    assert!(text.contains("PASS  a-esc-silent"), "{text}");
     assert!(
         text.contains("ok   failsafe = esc_lost: esc_lost at"),
         "{text}"
@@ -206,7 +207,7 @@ fn valhil_test_judges_scenarios_and_writes_junit() {
         sc.join("b-weak.toml"),
         format!(
             "title = 'expected to fail'\nknown_weakness = 'stale'\nduration_s = 3.0\n{base}\
-             [[faults]]\nkind = 'can_bus_off'\nat_s = 1.0\n[expect]\nfailsafe = 'esc_lost'\n"
+             [[faults]]\nkind = 'esc_silent'\ntarget = 'esc2'\nat_s = 1.5\n[expect]\nfailsafe = 'esc_lost'\n"
         ),
     )
     .unwrap();
