@@ -52,7 +52,8 @@
 //! start-up events. The data-path streams keep none: they come at 200 Hz to 1 kHz, so a late
 //! joiner has a fresh sample within milliseconds, and keeping one cost every send on the
 //! sensor-to-ESC path a history update (`valhil bench ipc`'s settings series measured 1.03 to
-//! 1.08 times bare iceoryx2 with it, 1.00 to 1.01 without); a node that restarts also cannot be
+//! 1.08 times bare iceoryx2 with it, 1.00 to 1.01 without, in a temporary A/B described in
+//! docs/benchmarks.md); a node that restarts also cannot be
 //! handed an old sample, a command above all, from before it started.
 //!
 //! Subscribers buffer [`DEFAULT_SUBSCRIBER_BUFFER`] samples (configurable up to
