@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole valhil test suite:
-#   1. cargo fmt --check and cargo clippy -D warnings;
+#   1. cargo fmt --check, and clippy's lints as errors on every crate of the workspace (the
+#      test build compiles them through clippy-driver: tests/clippy-wrapper);
 #   2. every Rust test (unit, property, doc, multi-process), with the Python peers
 #      (pydronecan, ticlib) as independent protocol checks;
 #   3. the vcan suite: SocketCAN tests on a real vcan0, in a QEMU VM when this kernel has
@@ -39,8 +40,25 @@ export VALHIL_PYTHON=$cache/venv/bin/python
 step "cargo fmt --check"
 cargo fmt --all -- --check
 
-step "cargo clippy -D warnings"
-cargo clippy --workspace --all-targets --locked -- -D warnings
+step "lint gate: clippy-driver -D warnings on the workspace's crates, in the test build"
+# Every crate of the workspace is compiled through clippy-driver with -D warnings (the lints
+# of `cargo clippy --workspace --all-targets -- -D warnings`: the test build compiles the same
+# targets, the workspace having no benches), the dependencies by rustc, once. A separate
+# `cargo clippy` would check every dependency a second time. Exported for the vcan suite's
+# cargo calls too, so that they reuse this build.
+export RUSTC_WORKSPACE_WRAPPER=$PWD/tests/clippy-wrapper
+# The gate's negative control: a file that breaks one default lint must fail through it.
+if "$RUSTC_WORKSPACE_WRAPPER" rustc --edition 2024 --crate-type lib --emit=metadata \
+    -o "$log.rmeta" tests/clippy-control.rs >"$log.clippy" 2>&1; then
+    echo "lint gate: tests/clippy-control.rs compiled without a clippy error" >&2
+    exit 1
+elif ! grep -q 'needless_return' "$log.clippy"; then
+    cat "$log.clippy" >&2
+    echo "lint gate: the control failed, but not on its lint" >&2
+    exit 1
+fi
+rm -f "$log.clippy" "$log.rmeta"
+echo "lint gate: the control file fails on clippy::needless_return, as it must"
 
 step "cargo test"
 cargo test --workspace --locked 2>&1 | tee -a "$log"

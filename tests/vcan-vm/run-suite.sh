@@ -54,13 +54,17 @@ wait_for() {
 }
 
 # ---- step: the SocketCAN driver tests (drivers/tests/vcan.rs) ---------------------------------
+# The vcan test binaries are built with the workspace selected (`--workspace`, one test target,
+# the feature on the drivers alone), so that the dependencies resolve the features they have in
+# the test command's `cargo test --workspace` and its build is reused: `-p valhil-drivers` alone
+# resolved them differently and rebuilt part of the tree (4 min of a cold run on 2 cores).
 build_driver_vcan_tests() {
     local exe
     command -v python3 >/dev/null 2>&1 || {
         note "missing: python3 (apt-get install python3), used to read cargo's JSON output"
         return 1
     }
-    exe=$("$CARGO" test -p valhil-drivers --features vcan-tests --test vcan --no-run \
+    exe=$("$CARGO" test --workspace --features valhil-drivers/vcan-tests --test vcan --no-run \
         --message-format=json-render-diagnostics |
         python3 -c '
 import json, sys
@@ -137,7 +141,7 @@ run_candump_smoke() {
 # ---- step: DroneCAN ESC round trip over vcan0 (drivers/tests/vcan_esc.rs) ---------------------
 build_esc_roundtrip() {
     local exe
-    exe=$("$CARGO" test -p valhil-drivers --features vcan-tests --test vcan_esc --no-run \
+    exe=$("$CARGO" test --workspace --features valhil-drivers/vcan-tests --test vcan_esc --no-run \
         --message-format=json-render-diagnostics |
         python3 -c '
 import json, sys
@@ -172,7 +176,7 @@ run_esc_roundtrip() {
 # parameters, every frame crossing vcan0 (VALHIL_SERVICES_BUS) instead of a shm bus.
 build_services_vcan0() {
     local exe
-    exe=$("$CARGO" test -p valhil-drivers --features vcan-tests --test node_services_pydronecan --no-run \
+    exe=$("$CARGO" test --workspace --features valhil-drivers/vcan-tests --test node_services_pydronecan --no-run \
         --message-format=json-render-diagnostics |
         python3 -c '
 import json, sys
@@ -595,6 +599,19 @@ main() {
     fi
     if [ "$mode" = vm ]; then
         note "mode: vm (one boot of tests/vcan-vm/run-in-vm.sh for all steps)"
+        # The guest sees the host's root read-only and the clone (its workdir) read-write, but
+        # its own empty /tmp, /run and /dev/shm: a target dir or a venv there would be missing
+        # in it, and every step would fail on that.
+        local d
+        for d in "${CARGO_TARGET_DIR:-$REPO/target}" "${VALHIL_CACHE:-$HOME/.cache/valhil}"; do
+            d=$(realpath -m "$d")
+            case "$d" in
+                "$REPO" | "$REPO"/*) ;;
+                /tmp | /tmp/* | /run/* | /dev/shm/*)
+                    note "$d is under /tmp, /run or /dev/shm, which the VM does not share: put CARGO_TARGET_DIR and VALHIL_CACHE elsewhere (or inside the clone)"
+                    return 2 ;;
+            esac
+        done
     else
         note "mode: direct (the host kernel has CAN)"
     fi
