@@ -285,6 +285,46 @@ impl FlightController {
         &self.vehicle
     }
 
+    /// Takes the gains and limits of `cfg` between two updates, each loop's PID bumplessly
+    /// ([`Pid::retune`]): a change applied at a tick boundary does not jump the command. The
+    /// attitude gains are `cfg`'s for this controller's airframe; the mixer policy is kept.
+    /// Returns the names of the loops whose PID changed (`altitude`, `position`, `roll`,
+    /// `pitch`, `yaw`), in that order.
+    ///
+    /// ```
+    /// use valhil_controllers::cascade::{ControlConfig, FlightController};
+    /// use valhil_controllers::{Airframe, VehicleConstants};
+    /// # let v = VehicleConstants { mass_kg: 2.0, gravity_m_s2: 9.81, thrust_coeff: 3.31e-5, drag_coeff: 7.5e-6, omega_max_rad_s: 500.0, arm_min_m: 0.20, arm_max_m: 0.30, arm_nominal_m: 0.25, standard_arm_m: 0.25 };
+    /// let mut cfg = ControlConfig::default();
+    /// let mut fc = FlightController::new(Airframe::Val, v, &cfg).unwrap();
+    /// cfg.val.roll.kp *= 2.0;
+    /// assert_eq!(fc.retune(&cfg).unwrap(), vec!["roll"]);
+    /// cfg.max_tilt_rad = 2.0;
+    /// assert!(fc.retune(&cfg).unwrap_err().to_string().contains("control.max_tilt_rad"));
+    /// ```
+    pub fn retune(&mut self, cfg: &ControlConfig) -> Result<Vec<&'static str>, ConfigError> {
+        cfg.validate("control")?;
+        let att = *cfg.attitude(self.airframe);
+        let mut changed = Vec::new();
+        for (name, pids, new) in [
+            ("altitude", vec![&mut self.altitude], cfg.altitude),
+            ("position", vec![&mut self.x, &mut self.y], cfg.position),
+            ("roll", vec![&mut self.roll], att.roll),
+            ("pitch", vec![&mut self.pitch], att.pitch),
+            ("yaw", vec![&mut self.yaw], att.yaw),
+        ] {
+            if pids.iter().any(|p| *p.config() != new) {
+                for p in pids {
+                    p.retune(new);
+                }
+                changed.push(name);
+            }
+        }
+        self.max_tilt_rad = cfg.max_tilt_rad;
+        self.max_tilt_compensation = cfg.max_tilt_compensation;
+        Ok(changed)
+    }
+
     /// Clears every integrator (e.g. on arming).
     pub fn reset(&mut self) {
         for pid in [
@@ -380,6 +420,67 @@ impl FlightController {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A roll gain doubled mid-flight, on both airframes: two controllers fed the same wobbling
+    /// state, one retuned at a peak of the roll error. Before the change their torques are
+    /// identical; at the change tick they differ by under 1 % of the difference the new gain
+    /// builds up over the next half second (the response changed); a gain applied without
+    /// re-basing (a fresh controller's state, the same integrators) would step by
+    /// `Δkp · e`, half of that difference at this error.
+    #[test]
+    fn a_retuned_roll_gain_changes_the_response_without_a_step() {
+        let v = crate::paper_vehicle();
+        for airframe in [Airframe::Val, Airframe::Standard] {
+            let cfg = ControlConfig::default();
+            let mut tuned = cfg;
+            match airframe {
+                Airframe::Val => tuned.val.roll.kp *= 2.0,
+                Airframe::Standard => tuned.standard.roll.kp *= 2.0,
+            }
+            let mut a = FlightController::new(airframe, v, &cfg).unwrap();
+            let mut b = a.clone();
+            let dt = 0.001;
+            let sp = Setpoint {
+                position_m: Vector3::new(0.0, 0.0, 10.0),
+                ..Default::default()
+            };
+            // Roll error 0.01 sin(2 pi t): its peak at 1.25 s, tick 1250.
+            let change = 1250;
+            let (mut at_change, mut after) = (0.0f64, 0.0f64);
+            for k in 0..1800 {
+                let t = k as f64 * dt;
+                let w = 2.0 * std::f64::consts::PI;
+                let s = StateEstimate {
+                    position_m: Vector3::new(0.0, 0.0, 10.0),
+                    euler_rad: Vector3::new(0.01 * (w * t).sin(), 0.0, 0.0),
+                    euler_rate_rad_s: Vector3::new(0.01 * w * (w * t).cos(), 0.0, 0.0),
+                    ..Default::default()
+                };
+                if k == change {
+                    assert_eq!(b.retune(&tuned).unwrap(), vec!["roll"]);
+                }
+                let ta = a.update(&s, &sp, dt).requested.torque_nm[0];
+                let tb = b.update(&s, &sp, dt).requested.torque_nm[0];
+                let d = (tb - ta).abs();
+                if k < change {
+                    assert_eq!(ta, tb, "{airframe:?}: tick {k}, before the change");
+                } else if k == change {
+                    at_change = d;
+                } else if k < change + 500 {
+                    after = after.max(d);
+                }
+            }
+            let kp = cfg.attitude(airframe).roll.kp;
+            assert!(
+                after > 0.5 * kp * 0.01,
+                "{airframe:?}: the response changed by {after}"
+            );
+            assert!(
+                at_change < 0.01 * after,
+                "{airframe:?}: step {at_change} at the change, {after} after"
+            );
+        }
+    }
 
     #[test]
     fn eq25_sign_drives_toward_the_setpoint() {

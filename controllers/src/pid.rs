@@ -147,6 +147,7 @@ pub struct Pid {
     primed: bool,
     last_value: f64,
     last_increment: f64,
+    last_error: f64,
 }
 
 impl Pid {
@@ -161,6 +162,7 @@ impl Pid {
             primed: false,
             last_value: 0.0,
             last_increment: 0.0,
+            last_error: 0.0,
         }
     }
 
@@ -176,6 +178,41 @@ impl Pid {
         self.primed = false;
         self.last_value = 0.0;
         self.last_increment = 0.0;
+        self.last_error = 0.0;
+    }
+
+    /// Takes new gains and options between two updates without a jump in the output
+    /// (bumpless transfer): the integral term is re-based by what the proportional and
+    /// derivative terms change at the last update's error and derivative, so that the next
+    /// update, on the same inputs, gives the same output; from there the new gains act on the
+    /// error as it changes, and the integrator works the shift off. Returns the shift (output
+    /// units).
+    ///
+    /// With `ki = 0` in the new config there is no integrator to carry the shift (it would stay
+    /// for ever): the gains then apply at once and the output steps by
+    /// `Δkp · e + Δkd · ė`. The integral is clamped to the new `integral_limit`.
+    ///
+    /// ```
+    /// use valhil_controllers::pid::{Pid, PidConfig};
+    /// let mut pid = Pid::new(PidConfig::new(2.0, 1.0, 0.0));
+    /// let before = pid.update(0.5, 0.0, 0.01).value;
+    /// pid.retune(PidConfig::new(4.0, 1.0, 0.0));
+    /// // The same error one step later: only the integrator's own step, no kp jump.
+    /// let after = pid.update(0.5, 0.0, 0.01).value;
+    /// assert!((after - before - 1.0 * 0.5 * 0.01).abs() < 1e-12);
+    /// ```
+    pub fn retune(&mut self, cfg: PidConfig) -> f64 {
+        let old = self.cfg;
+        let shift = if cfg.ki > 0.0 {
+            (old.kp - cfg.kp) * self.last_error + (old.kd - cfg.kd) * self.derivative
+        } else {
+            0.0
+        };
+        let il = cfg.integral_limit;
+        let before = self.integral;
+        self.integral = (self.integral + shift).clamp(-il, il);
+        self.cfg = cfg;
+        self.integral - before
     }
 
     /// The integral term's current contribution (output units).
@@ -236,6 +273,7 @@ impl Pid {
     }
 
     fn finish(&mut self, error: f64, derivative: f64, dt_s: f64) -> PidOutput {
+        self.last_error = error;
         let c = &self.cfg;
         let p = c.kp * error;
         let d = c.kd * derivative;

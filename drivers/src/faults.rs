@@ -443,6 +443,87 @@ impl Fault {
             format!("{} {} {p}", self.kind.name(), self.target)
         }
     }
+
+    /// The fault as written: the spec that [`FaultSpec::to_fault`] reads back into this very
+    /// fault, its seed explicit (so the fault no longer depends on its position in a list).
+    /// The supervisor keeps a run's faults in the run folder this way, for a restarted plant.
+    ///
+    /// ```
+    /// use valhil_drivers::faults::FaultSpec;
+    /// let spec = FaultSpec { kind: "can_delay".into(), delay_s: Some(0.01), at_s: 2.0, ..Default::default() };
+    /// let f = spec.to_fault("faults[0]").unwrap();
+    /// let back = f.to_spec();
+    /// assert_eq!(back.seed, Some(f.seed));
+    /// assert_eq!(back.to_fault("elsewhere").unwrap(), f);
+    /// ```
+    pub fn to_spec(&self) -> FaultSpec {
+        let mut s = FaultSpec {
+            kind: self.kind.name().to_string(),
+            target: Some(self.target.to_string()),
+            at_s: self.at_s,
+            duration_s: self.duration_s,
+            seed: Some(self.seed),
+            ..FaultSpec::default()
+        };
+        match &self.kind {
+            FaultKind::CanDrop {
+                probability,
+                data_type_ids,
+                source_nodes,
+            } => {
+                s.probability = Some(*probability);
+                s.data_type_ids = Some(data_type_ids.clone());
+                s.source_nodes = Some(source_nodes.clone());
+            }
+            FaultKind::CanDelay { delay_s, jitter_s } => {
+                s.delay_s = Some(*delay_s);
+                s.jitter_s = Some(*jitter_s);
+            }
+            FaultKind::CanCorrupt { probability } | FaultKind::TicCorrupt { probability } => {
+                s.probability = Some(*probability);
+            }
+            FaultKind::CanBabble { rate_hz, node_id } => {
+                s.rate_hz = Some(*rate_hz);
+                s.node_id = Some(*node_id);
+            }
+            FaultKind::EscReboot { down_s } => s.down_s = Some(*down_s),
+            FaultKind::EscMotorFailure {
+                thrust_fraction,
+                telemetry_shows,
+            } => {
+                s.thrust_fraction = Some(*thrust_fraction);
+                s.telemetry_shows = Some(*telemetry_shows);
+            }
+            FaultKind::EscOverheat { temperature_k } => s.temperature_k = Some(*temperature_k),
+            FaultKind::EscOverCurrent { current_a } => s.current_a = Some(*current_a),
+            FaultKind::SensorBias { offset } => s.offset = Some(*offset),
+            FaultKind::SensorNoise { sigma } => s.sigma = Some(*sigma),
+            FaultKind::SensorDelay { delay_s } => s.delay_s = Some(*delay_s),
+            FaultKind::GnssJump { jump_m } => s.jump_m = Some(*jump_m),
+            FaultKind::Wind {
+                wind_m_s,
+                gust_m_s,
+                gust_period_s,
+            } => {
+                s.wind_m_s = Some(*wind_m_s);
+                s.gust_m_s = Some(*gust_m_s);
+                s.gust_period_s = Some(*gust_period_s);
+            }
+            FaultKind::Payload { mass_kg } => s.mass_kg = Some(*mass_kg),
+            FaultKind::CanBusOff
+            | FaultKind::EscSilent
+            | FaultKind::EscTelemetryStuck
+            | FaultKind::TicStall
+            | FaultKind::TicNoReply
+            | FaultKind::TicReset
+            | FaultKind::SensorDropout
+            | FaultKind::SensorStuck
+            | FaultKind::GnssLoss
+            | FaultKind::NodeKill
+            | FaultKind::NodeStall => {}
+        }
+        s
+    }
 }
 
 /// A fault as written: one flat table whose `kind` says which parameters it takes (see the
@@ -464,7 +545,8 @@ pub struct FaultSpec {
     /// Duration (s), > 0; absent: until the end.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration_s: Option<f64>,
-    /// Seed of the fault's random draws; absent: derived from its position.
+    /// Seed of the fault's random draws, at most `i64::MAX` (a TOML integer); absent: derived
+    /// from its position.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -789,6 +871,14 @@ impl FaultSpec {
             "node_stall" => FaultKind::NodeStall,
             other => return err("kind", format!("internal: kind `{other}` has no parser")),
         };
+        if let Some(seed) = self.seed
+            && i64::try_from(seed).is_err()
+        {
+            return err(
+                "seed",
+                format!("must be at most {} (a TOML integer), got {seed}", i64::MAX),
+            );
+        }
         Ok(Fault {
             kind,
             target,
@@ -799,11 +889,13 @@ impl FaultSpec {
     }
 }
 
-/// FNV-1a of the text: a stable default seed per position.
+/// FNV-1a of the text, top bit cleared: a stable default seed per position that a TOML
+/// integer (an `i64`) can hold, so that [`Fault::to_spec`] can write it.
 fn seed_of(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+    let h = s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
-    })
+    });
+    h & (i64::MAX as u64)
 }
 
 fn parse_index(t: &str, what: &str) -> Result<usize, String> {
@@ -890,7 +982,7 @@ mod tests {
 
     #[test]
     fn every_kind_has_a_parser_and_a_name_round_trip() {
-        for info in KINDS {
+        for (n, info) in KINDS.iter().enumerate() {
             let mut s = FaultSpec {
                 kind: info.name.to_string(),
                 duration_s: Some(1.0),
@@ -927,11 +1019,24 @@ mod tests {
                     clear(&mut s, p);
                 }
             }
+            // Each at its own position, so that the derived seeds differ (about half of the
+            // raw hashes would not fit a TOML integer).
             let f = s
-                .to_fault("f")
+                .to_fault(&format!("faults[{n}]"))
                 .unwrap_or_else(|e| panic!("{}: {e}", info.name));
             assert_eq!(f.kind.name(), info.name);
             assert_eq!(KINDS[f.kind.index()].name, info.name);
+            // Written back and read again, through TOML text as the run folder keeps it, with
+            // a start and a duration that have no short decimal form: the same fault, its
+            // seed included, whatever prefix reads it.
+            let mut f = f;
+            f.at_s = 1.0 / 3.0;
+            f.duration_s = Some(0.1 + 0.2);
+            let text = toml::to_string(&f.to_spec()).unwrap();
+            let back = spec(&text)
+                .to_fault("elsewhere")
+                .unwrap_or_else(|e| panic!("{}: {e}\n{text}", info.name));
+            assert_eq!(back, f, "{text}");
         }
     }
 

@@ -317,3 +317,81 @@ fn valhil_inject_applies_refuses_and_clears_on_a_live_run() {
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("no reply"), "{err}");
 }
+
+/// A plant restarted in the middle of a run applies again every fault injected before (not
+/// only the last one forwarded), from the run's fault file, which lists them all: two faults
+/// injected, then the plant killed (`node_kill`) and restarted (`restart = "on_failure"`);
+/// both faults start again in the new plant, and `faults.toml` in the run folder has the three.
+#[test]
+fn a_restarted_plant_applies_every_injected_fault_again() {
+    let _one = serial();
+    let dir = scratch("faults-restart");
+    let prefix = unique("frst");
+    let cfg = write_config(
+        &dir,
+        "f.toml",
+        &hover(&prefix)
+            .replace("hold_s = 4.0", "hold_s = 60.0")
+            .replace(
+                "[run]\n",
+                "[run]\nrestart = 'on_failure'\nstop_on_crash = false\n",
+            ),
+    );
+    let mut run = Run::builder(&dir)
+        .args(["--duration", "60"])
+        .bus(&format!("shm:{prefix}"))
+        .config(&cfg)
+        .spawn();
+    let inject = |args: &[&str]| {
+        let mut a = vec!["inject", "--prefix", prefix.as_str()];
+        a.extend_from_slice(args);
+        let out = valhil(&a, &dir);
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        (out.status.code(), text)
+    };
+    valhil_tests::run::wait_for("the run to answer valhil inject", || {
+        inject(&["--clear"]).0 == Some(0)
+    });
+    let silent = "[plant] Warn: esc_silent esc2";
+    let noise = "[plant] Warn: sensor_noise ahrs";
+    for (args, line) in [
+        (&["esc_silent", "esc2"][..], silent),
+        (&["sensor_noise", "ahrs", "sigma=0.01"][..], noise),
+    ] {
+        let (code, text) = inject(args);
+        assert_eq!(code, Some(0), "{text}");
+        valhil_tests::run::wait_for("the plant to report the fault's start", || {
+            run.log_has(line)
+        });
+    }
+    let (code, text) = inject(&["node_kill", "plant"]);
+    assert_eq!(code, Some(0), "{text}");
+    let count = |run: &mut Run, line: &str| run.text().matches(line).count();
+    valhil_tests::run::wait_for("the restarted plant to start both faults again", || {
+        count(&mut run, silent) >= 2 && count(&mut run, noise) >= 2
+    });
+    let f = run.finish();
+    let s = f.summary();
+    assert!(s["restarts"].as_u64().unwrap() >= 1, "{s}");
+    let file = std::path::Path::new(s["run_dir"].as_str().unwrap()).join("faults.toml");
+    let kinds: Vec<String> = valhil_core::faults::read_run_faults(&file)
+        .unwrap()
+        .iter()
+        .map(|f| f.describe())
+        .collect();
+    assert_eq!(
+        kinds,
+        vec![
+            "esc_silent esc2",
+            "sensor_noise ahrs sigma=0.01",
+            "node_kill plant"
+        ],
+        "{}",
+        f.stderr
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -2,7 +2,7 @@
 //!
 //! This file holds the clap tree and the dispatch; each command group has its module:
 //! [`run`] (run, node, arm, disarm, clean), [`replay`], [`experiment`] (experiment, tune), [`bench`],
-//! [`emulate`], [`can`], [`config`], [`inject`], [`test`] and [`top`].
+//! [`emulate`], [`can`], [`config`], [`inject`], [`param`], [`test`] and [`top`].
 
 mod bench;
 mod can;
@@ -10,6 +10,7 @@ mod config;
 mod emulate;
 mod experiment;
 mod inject;
+mod param;
 mod replay;
 mod run;
 mod test;
@@ -84,6 +85,13 @@ enum Command {
     /// Exit status: 0 applied; 1 refused by the run (the reason is printed); 2 bad arguments,
     /// or no run with that prefix answering.
     Inject(inject::InjectArgs),
+    /// List, read or change the live parameters of a running run (`valhil param set --prefix P
+    /// control.val.roll.kp 7`): the controller's gains and its tilt limit, checked against
+    /// their ranges; the control node applies a change at its next tick, bumplessly.
+    ///
+    /// Exit status: 0 answered or applied; 1 refused by the run (the reason is printed); 2 bad
+    /// arguments, or no run with that prefix answering.
+    Param(param::ParamArgs),
     /// A live terminal view of a running run: nodes, arm state, flight, rotors, arms, ESCs,
     /// Tics, bus, latency and events; keys arm, disarm and inject or clear faults.
     ///
@@ -159,6 +167,7 @@ fn main() -> Result<()> {
         Command::Replay(a) => replay::replay(a),
         Command::Test(a) => test::test(a),
         Command::Inject(a) => inject::inject(a),
+        Command::Param(a) => param::param(a),
         Command::Top(a) => top::top(a),
         Command::Arm { prefix } => run::operator(&prefix, true),
         Command::Disarm { prefix } => run::operator(&prefix, false),

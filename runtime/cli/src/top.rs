@@ -1,7 +1,8 @@
 //! `valhil top`: a terminal view of a running run (ratatui on crossterm), fed by
 //! [`valhil_core::monitor`] from the run's streams. It only subscribes, so a node never waits
-//! for it; arming, disarming and faults go through the same services as `valhil arm` and
-//! `valhil inject`, each in a thread of its own so the screen never blocks.
+//! for it; arming, disarming, faults and parameter changes go through the same services as
+//! `valhil arm`, `valhil inject` and `valhil param`, each in a thread of its own so the screen
+//! never blocks.
 //!
 //! The screen is laid out for 80x24 (an ssh session's default); a larger terminal shows more
 //! of the event log. [`draw`] is pure (the view, the UI state and the time in, a frame out), so
@@ -20,6 +21,7 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::Paragraph;
 use valhil_core::config::Schedule;
 use valhil_core::ipc::inject::{InjectClient, InjectRequest};
+use valhil_core::ipc::param::{ParamClient, ParamRequest};
 use valhil_core::ipc::samples::{EventLevel, NodeState, PhaseCode, now_ns};
 use valhil_core::ipc::services::ServiceSet;
 use valhil_core::monitor::{Monitor, RunView, live_runs};
@@ -76,6 +78,9 @@ pub enum Mode {
     Confirm(Action),
     /// Typing a fault: `kind target key=value...`; Enter sends it, Esc cancels.
     Inject(String),
+    /// Typing a parameter change: `key value` (`valhil param set`); Enter sends it, Esc
+    /// cancels.
+    Param(String),
 }
 
 /// The UI's own state (the run's is in [`RunView`]).
@@ -110,6 +115,34 @@ pub enum Request {
     Operator(bool),
     /// Send this fault request.
     Inject(Box<InjectRequest>),
+    /// Send this parameter change.
+    Param(Box<ParamRequest>),
+}
+
+/// One key on a line being typed.
+enum Typed {
+    /// Still typing: the line so far.
+    Typing(String),
+    /// Enter: the line.
+    Enter(String),
+    /// Esc.
+    Cancel,
+}
+
+fn type_key(mut text: String, code: KeyCode) -> Typed {
+    match code {
+        KeyCode::Esc => Typed::Cancel,
+        KeyCode::Enter => Typed::Enter(text),
+        KeyCode::Backspace => {
+            text.pop();
+            Typed::Typing(text)
+        }
+        KeyCode::Char(c) => {
+            text.push(c);
+            Typed::Typing(text)
+        }
+        _ => Typed::Typing(text),
+    }
 }
 
 /// Handles one key; pure, so the tests drive it without a terminal.
@@ -131,22 +164,25 @@ pub fn on_key(ui: &mut Ui, view: &RunView, code: KeyCode, ctrl: bool) -> Request
             ui.message = Some(format!("cancelled: {}", action.question()));
             Request::None
         }
-        Mode::Inject(mut text) => {
-            match code {
-                KeyCode::Esc => ui.message = Some("cancelled: inject".into()),
-                KeyCode::Enter => match inject_request(&text) {
+        Mode::Inject(text) => {
+            match type_key(text, code) {
+                Typed::Typing(t) => ui.mode = Mode::Inject(t),
+                Typed::Cancel => ui.message = Some("cancelled: inject".into()),
+                Typed::Enter(t) => match inject_request(&t) {
                     Ok(r) => return Request::Inject(Box::new(r)),
                     Err(e) => ui.message = Some(format!("inject: {e:#}")),
                 },
-                KeyCode::Backspace => {
-                    text.pop();
-                    ui.mode = Mode::Inject(text);
-                }
-                KeyCode::Char(c) => {
-                    text.push(c);
-                    ui.mode = Mode::Inject(text);
-                }
-                _ => ui.mode = Mode::Inject(text),
+            }
+            Request::None
+        }
+        Mode::Param(text) => {
+            match type_key(text, code) {
+                Typed::Typing(t) => ui.mode = Mode::Param(t),
+                Typed::Cancel => ui.message = Some("cancelled: param".into()),
+                Typed::Enter(t) => match param_request(&t) {
+                    Ok(r) => return Request::Param(Box::new(r)),
+                    Err(e) => ui.message = Some(format!("param: {e:#}")),
+                },
             }
             Request::None
         }
@@ -163,11 +199,25 @@ pub fn on_key(ui: &mut Ui, view: &RunView, code: KeyCode, ctrl: bool) -> Request
                 KeyCode::Char('d') => ui.mode = Mode::Confirm(Action::Disarm),
                 KeyCode::Char('c') => ui.mode = Mode::Confirm(Action::ClearFaults),
                 KeyCode::Char('i') => ui.mode = Mode::Inject(String::new()),
+                KeyCode::Char('s') => ui.mode = Mode::Param(String::new()),
                 _ => {}
             }
             Request::None
         }
     }
+}
+
+/// The request of a typed parameter line, `key value`, checked as `valhil param set` checks
+/// its arguments (the run checks the key and the range).
+fn param_request(text: &str) -> Result<ParamRequest> {
+    let mut words = text.split_whitespace();
+    let (Some(key), Some(value), None) = (words.next(), words.next(), words.next()) else {
+        anyhow::bail!("type a key and a value: control.val.roll.kp 7");
+    };
+    let value: f64 = value
+        .parse()
+        .with_context(|| format!("`{value}` is not a number"))?;
+    ParamRequest::set(key, value).map_err(anyhow::Error::msg)
 }
 
 /// The request of a typed fault line, checked as `valhil inject` checks its arguments.
@@ -431,12 +481,16 @@ pub fn draw(frame: &mut Frame, live: &RunView, ui: &Ui, now_ns: u64) {
             format!("inject> {t}_  (kind target key=value; Enter sends, Esc cancels)"),
             Style::new().add_modifier(Modifier::REVERSED),
         ),
+        Mode::Param(t) => Line::styled(
+            format!("param> {t}_  (key value; Enter sends, Esc cancels)"),
+            Style::new().add_modifier(Modifier::REVERSED),
+        ),
         Mode::Normal => Line::from(ui.message.clone().unwrap_or_default()),
     };
     frame.render_widget(Paragraph::new(m), msg);
     frame.render_widget(
         Paragraph::new(Line::styled(
-            "a arm  d disarm  i inject  c clear faults  p pause  q quit",
+            "a arm  d disarm  i inject  c clear faults  s set param  p pause  q quit",
             Style::new().add_modifier(Modifier::DIM),
         )),
         foot,
@@ -475,6 +529,10 @@ fn spawn_request(prefix: &str, req: Request, tx: mpsc::Sender<String>) {
                 Ok(t) => t,
                 Err(e) => format!("inject: {e:#}"),
             },
+            Request::Param(r) => match param(&prefix, *r) {
+                Ok(t) => t,
+                Err(e) => format!("param: {e:#}"),
+            },
             Request::None | Request::Quit => return,
         };
         let _ = tx.send(line);
@@ -488,6 +546,25 @@ fn inject(prefix: &str, r: InjectRequest) -> Result<String> {
         .clean_on_start(false)
         .build()?;
     let client = InjectClient::open(&set)?;
+    Ok(
+        match client
+            .request(r, INJECT_TIMEOUT)
+            .map_err(anyhow::Error::msg)?
+        {
+            None => format!("no reply within {} s", INJECT_TIMEOUT.as_secs()),
+            Some(r) if r.accepted != 0 => format!("applied: {}", r.text()),
+            Some(r) => format!("refused: {}", r.text()),
+        },
+    )
+}
+
+fn param(prefix: &str, r: ParamRequest) -> Result<String> {
+    let set = ServiceSet::builder()
+        .prefix(prefix)
+        .node_name("valhil-top-param")
+        .clean_on_start(false)
+        .build()?;
+    let client = ParamClient::open(&set)?;
     Ok(
         match client
             .request(r, INJECT_TIMEOUT)
@@ -824,6 +901,36 @@ mod tests {
         assert_eq!(on_key(&mut ui, &v, KeyCode::Enter, false), Request::None);
         assert!(
             ui.message.as_deref().unwrap().contains("no_such_fault"),
+            "{:?}",
+            ui.message
+        );
+        // A parameter change typed and sent; a line that is not `key value` is refused.
+        on_key(&mut ui, &v, KeyCode::Char('s'), false);
+        for c in "control.val.roll.kp 7.5".chars() {
+            on_key(&mut ui, &v, KeyCode::Char(c), false);
+        }
+        let lines = screen(&v, &ui, 80, 24);
+        assert!(
+            lines[22].contains("param> control.val.roll.kp 7.5_"),
+            "{}",
+            lines[22]
+        );
+        assert_eq!(
+            on_key(&mut ui, &v, KeyCode::Enter, false),
+            Request::Param(Box::new(
+                ParamRequest::set("control.val.roll.kp", 7.5).unwrap()
+            ))
+        );
+        on_key(&mut ui, &v, KeyCode::Char('s'), false);
+        for c in "control.val.roll.kp fast".chars() {
+            on_key(&mut ui, &v, KeyCode::Char(c), false);
+        }
+        assert_eq!(on_key(&mut ui, &v, KeyCode::Enter, false), Request::None);
+        assert!(
+            ui.message
+                .as_deref()
+                .unwrap()
+                .contains("`fast` is not a number"),
             "{:?}",
             ui.message
         );

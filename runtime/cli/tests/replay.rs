@@ -46,6 +46,7 @@ fn write_journal(path: &Path) {
                 armed: u8::from(i >= 20),
                 ..ActuatorFeedback::default()
             }),
+            param: None,
         };
         let output = node.tick(&tick, input, &mut events).unwrap();
         w.push(ControlRecord {

@@ -12,7 +12,8 @@
 //! `at_s` counts from the run's start: the `CLOCK_MONOTONIC` instant `valhil run` stamps
 //! before it starts the nodes and hands to each in [`RUN_START_ENV`]. A node started by hand
 //! counts from its own start. Because the schedule is in run time, a restarted plant applies
-//! again the faults still active at its new start.
+//! again the faults still active at its new start: it reads the run's whole list, injected
+//! faults and clears included, from the run folder ([`write_run_faults`]).
 //!
 //! ```
 //! use valhil_core::config::Config;
@@ -29,6 +30,8 @@
 //! assert!(hw.to_string().contains("faults[0]"), "{hw}");
 //! ```
 
+use std::path::Path;
+
 use valhil_drivers::faults::{Fault, FaultTarget, TargetClass, faults_from_specs};
 
 use crate::config::Config;
@@ -43,6 +46,66 @@ pub const RUN_START_ENV: &str = "VALHIL_RUN_START_NS";
 /// The run's start from [`RUN_START_ENV`], if this process was started by `valhil run`.
 pub fn run_start_from_env() -> Option<u64> {
     std::env::var(RUN_START_ENV).ok()?.parse().ok()
+}
+
+/// Set by `valhil run` on the plant node: the path of the run's fault file
+/// ([`write_run_faults`]), `runs/<run>/faults.toml`.
+pub const RUN_FAULTS_ENV: &str = "VALHIL_RUN_FAULTS";
+
+/// The file name of the run's fault file in the run folder.
+pub const RUN_FAULTS_FILE: &str = "faults.toml";
+
+/// The run's fault file as `valhil run` keeps it: one `[[faults]]` list.
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunFaults {
+    faults: Vec<FaultSpec>,
+}
+
+/// Writes every fault of the run as the supervisor knows it (the config's `[[faults]]`, then
+/// each `valhil inject`, with `--clear` applied as [`end_all`] applies it) to `path`, as a
+/// `[[faults]]` list with explicit seeds.
+///
+/// The supervisor writes it before the plant starts and again before it forwards each
+/// injection or clear, so the file is never behind the `faults` stream. A plant started into
+/// the run (a restart) reads it, after it subscribed to the stream, instead of the config's
+/// list: every fault still active or to come is applied again, whatever was injected, and a
+/// cleared fault stays ended. The write goes to a temporary file renamed over `path`, so a
+/// reader sees one whole list or the previous one.
+///
+/// ```
+/// let dir = std::env::temp_dir().join(format!("valhil-doc-faults-{}", std::process::id()));
+/// std::fs::create_dir_all(&dir).unwrap();
+/// let path = dir.join("faults.toml");
+/// let f = valhil_core::faults::FaultSpec { kind: "esc_silent".into(), target: Some("esc2".into()), at_s: 3.0, ..Default::default() }
+///     .to_fault("inject").unwrap();
+/// valhil_core::faults::write_run_faults(&path, &[f.clone()]).unwrap();
+/// assert_eq!(valhil_core::faults::read_run_faults(&path).unwrap(), vec![f]);
+/// # std::fs::remove_dir_all(&dir).unwrap();
+/// ```
+pub fn write_run_faults(path: &Path, faults: &[Fault]) -> std::io::Result<()> {
+    let text = toml::to_string(&RunFaults {
+        faults: faults.iter().map(Fault::to_spec).collect(),
+    })
+    .map_err(std::io::Error::other)?;
+    crate::files::write_replacing(path, &text)
+}
+
+/// Reads a run's fault file ([`write_run_faults`]); the error names the file and the entry
+/// (`PATH: faults[i].key`).
+pub fn read_run_faults(path: &Path) -> Result<Vec<Fault>, String> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    let list: RunFaults =
+        toml::from_str(&text).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    list.faults
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            s.to_fault(&format!("faults[{i}]"))
+                .map_err(|e| format!("{}: {e}", path.display()))
+        })
+        .collect()
 }
 
 /// The config's faults, typed, each checked against this run: an emulated device or the plant
@@ -189,9 +252,16 @@ impl FaultSchedule {
         n
     }
 
-    /// Adds a fault (a live injection).
-    pub fn push(&mut self, f: Fault) {
+    /// Adds a fault (a live injection), unless the schedule has it already; returns whether it
+    /// was added. A restarted plant can read one injection twice, in the run's fault file and on
+    /// the stream ([`write_run_faults`]); no two distinct injections are equal, since one target
+    /// takes one fault at a time.
+    pub fn push(&mut self, f: Fault) -> bool {
+        if self.entries.iter().any(|(g, _)| *g == f) {
+            return false;
+        }
         self.entries.push((f, FaultState::Pending));
+        true
     }
 
     /// The faults and where each stands.
@@ -353,6 +423,79 @@ mod tests {
             let new = spec.to_fault("inject").unwrap();
             assert!(faults.iter().all(|f| !f.overlaps(&new)), "{target}");
         }
+    }
+
+    /// What a restarted plant rebuilds from the run's fault file: every fault still active or
+    /// to come, injected ones included, and no cleared one; an injection it reads twice (file
+    /// and stream) is scheduled once.
+    #[test]
+    fn the_run_fault_file_gives_a_restarted_plant_the_whole_run() {
+        let dir = std::env::temp_dir().join(format!("valhil-run-faults-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(RUN_FAULTS_FILE);
+        let c = cfg(
+            "[[faults]]\nkind = 'wind'\nwind_m_s = [1, 0, 0]\nat_s = 1.0\n\
+             [[faults]]\nkind = 'node_kill'\ntarget = 'control'\nat_s = 30.0\n",
+        )
+        .unwrap();
+        let mut known = run_faults(&c).unwrap();
+        let inject = |text: &str, at_s: f64| {
+            let mut spec: FaultSpec = toml::from_str(text).unwrap();
+            spec.at_s = at_s;
+            spec.to_fault("inject").unwrap()
+        };
+        known.push(inject("kind = 'esc_silent'\ntarget = 'esc2'", 2.0));
+        known.push(inject(
+            "kind = 'sensor_bias'\ntarget = 'ahrs'\noffset = [0.1, 0, 0]",
+            3.0,
+        ));
+        write_run_faults(&path, &known).unwrap();
+        let restarted = |t_s: f64| {
+            let mut s = FaultSchedule::new(read_run_faults(&path).unwrap(), |f| {
+                f.kind.class() != TargetClass::Node
+            });
+            s.skip_ended(t_s);
+            let mut started: Vec<String> = s
+                .due(t_s)
+                .iter()
+                .filter(|t| t.start)
+                .map(|t| t.fault.describe())
+                .collect();
+            started.sort();
+            (s, started)
+        };
+        // Restarted at 4 s: the wind of the config and both injections start again.
+        let (mut s, started) = restarted(4.0);
+        assert_eq!(
+            started,
+            vec![
+                "esc_silent esc2",
+                "sensor_bias ahrs offset=[0.1, 0, 0]",
+                "wind plant wind_m_s=[1, 0, 0] gust_m_s=0 gust_period_s=5"
+            ]
+        );
+        assert!(
+            !s.push(known[3].clone()),
+            "read in the file and again on the stream"
+        );
+        // Cleared at 5 s (the node fault to come too), one more injection at 6 s.
+        end_all(&mut known, 5.0);
+        known.push(inject("kind = 'gnss_loss'", 6.0));
+        write_run_faults(&path, &known).unwrap();
+        let (_, started) = restarted(7.0);
+        assert_eq!(started, vec!["gnss_loss gnss"]);
+        assert!(read_run_faults(&path).unwrap().iter().all(|f| {
+            // A pending fault cleared shrinks to an instant at the clear.
+            f.kind.name() != "node_kill" || f.end_s().is_some_and(|e| e <= 5.0 + 1e-6)
+        }));
+        // A damaged file is named, with the entry.
+        std::fs::write(&path, "[[faults]]\nkind = 'esc_silent'\ntarget = 'esc9'\n").unwrap();
+        let e = read_run_faults(&path).unwrap_err();
+        assert!(
+            e.contains(RUN_FAULTS_FILE) && e.contains("faults[0].target"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

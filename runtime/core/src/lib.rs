@@ -14,6 +14,9 @@
 //! - [`supervision`]: nodes stop with their supervisor; only its control node commands.
 //! - [`journal`]: per-tick journals of the control node and their bit-for-bit replay
 //!   (`valhil replay`); the other three nodes are not journaled yet.
+//! - [`files`]: the run folder's files rewritten while a run goes (whole or not at all).
+//! - [`params`]: the live parameters of a run (`valhil param`): which keys, their checks, the
+//!   run folder's record of changes.
 //! - [`monitor`]: a read-only view of a running run, fed from its streams (`valhil top`).
 //! - [`metrics`]: the tracking metrics and verdict shared with the lab.
 //! - [`stats`]: nearest-rank percentiles and series summaries, shared by the loop's health and
@@ -21,11 +24,13 @@
 
 pub mod config;
 pub mod faults;
+pub mod files;
 pub mod ipc;
 pub mod journal;
 pub mod metrics;
 pub mod monitor;
 pub mod nodes;
+pub mod params;
 pub mod rtloop;
 pub mod stats;
 pub mod supervision;

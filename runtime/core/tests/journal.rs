@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
 use valhil_core::config::Config;
-use valhil_core::ipc::samples::{ActuatorFeedback, StateEstimate};
+use valhil_core::ipc::samples::{ActuatorFeedback, ParamChange, StateEstimate};
 use valhil_core::journal::replay::{journal_config, replay_control, with_set};
 use valhil_core::journal::{
     ControlRecord, FLAG_CLOSED, FLAG_DROPPED, FORMAT_VERSION, Journal, JournalError, JournalHeader,
@@ -22,6 +22,8 @@ const TICKS: u64 = 3000;
 const T0: u64 = 1_000_000_000;
 const PERIOD: u64 = 1_000_000;
 const ARM_TICK: u64 = 50;
+/// The tick whose input carries a live parameter change.
+const PARAM_TICK: u64 = 2200;
 
 fn config() -> Config {
     let mut cfg = Config::default();
@@ -61,7 +63,13 @@ fn scripted_input(i: u64) -> ControlInput {
         arm_m: [0.2; 4],
         ..ActuatorFeedback::default()
     });
-    ControlInput { state, feedback }
+    // A live parameter change mid-flight (`valhil param set`), journaled with the tick.
+    let param = (i == PARAM_TICK).then(|| ParamChange::new("control.val.pitch.kp", 9.0).unwrap());
+    ControlInput {
+        state,
+        feedback,
+        param,
+    }
 }
 
 fn tick(i: u64) -> Tick {
@@ -134,6 +142,21 @@ fn a_journaled_flight_replays_identically() {
     assert_eq!(j.header.incarnation, 2);
     assert_eq!(j.header.node, "control");
     assert_eq!(j.records, recs);
+    let changes: Vec<u64> = j
+        .records
+        .iter()
+        .filter(|r| {
+            r.input
+                .param
+                .is_some_and(|p| p.key() == "control.val.pitch.kp" && p.value == 9.0)
+        })
+        .map(|r| r.tick.index)
+        .collect();
+    assert_eq!(
+        changes,
+        vec![PARAM_TICK],
+        "the change is journaled at its tick"
+    );
     let cfg = journal_config(&j).unwrap();
     assert_eq!(cfg, config());
     let r = replay_control(&j, &cfg).unwrap();
@@ -148,6 +171,46 @@ fn a_journaled_flight_replays_identically() {
     // Setting a key to its own value changes nothing.
     let same = with_set(&cfg, "control.val.roll.kp", "6.0").unwrap();
     assert!(replay_control(&j, &same).unwrap().is_identical());
+}
+
+/// The scripted flight's parameter change acts from its tick on: flown again without it, every
+/// output before the tick is the same and some after it differ, so a replay that reproduces the
+/// recorded outputs has re-applied it at that tick. The node reports it as an event.
+#[test]
+fn a_live_parameter_change_acts_from_its_tick() {
+    let fly = |with_change: bool| {
+        let mut node = ControlNode::new(&config(), ControlIdentity::default()).unwrap();
+        let mut events = Vec::new();
+        node.start(T0, &mut events).unwrap();
+        let outputs: Vec<_> = (0..TICKS)
+            .map(|i| {
+                let mut input = scripted_input(i);
+                if !with_change {
+                    input.param = None;
+                }
+                node.tick(&tick(i), input, &mut events).unwrap()
+            })
+            .collect();
+        (outputs, events, node.config().control.val.pitch.kp)
+    };
+    let (changed, events, kp) = fly(true);
+    let (plain, plain_events, plain_kp) = fly(false);
+    assert_eq!((kp, plain_kp), (9.0, 6.0));
+    let k = PARAM_TICK as usize;
+    assert_eq!(changed[..k], plain[..k]);
+    assert!(changed[k..].iter().zip(&plain[k..]).any(|(a, b)| a != b));
+    let texts: Vec<String> = events.iter().map(|(_, _, t)| t.clone()).collect();
+    assert!(
+        texts.iter().any(|t| t.starts_with(&format!(
+            "param control.val.pitch.kp: 6 -> 9 at tick {PARAM_TICK} (bumpless: pitch)"
+        ))),
+        "{texts:?}"
+    );
+    assert!(
+        plain_events
+            .iter()
+            .all(|(_, _, t)| !t.starts_with("param "))
+    );
 }
 
 /// A changed roll gain is reported from the first tick where it can act (the first whose

@@ -210,6 +210,7 @@ fn fly(cfg: &Config, max_s: f64) -> Flight {
                     let input = ControlInput {
                         state: state.latest(),
                         feedback: feedback.latest(),
+                        param: None,
                     };
                     if let Some(ControlOutput {
                         command: c,

@@ -9,14 +9,10 @@
 //! accepted that is not applied: a node fault it applies itself, a device fault it forwards
 //! to the plant as a [`FaultCommand`] with the start on the run's clock.
 
-use std::time::{Duration, Instant};
-
-use iceoryx2::port::client::Client;
-use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 
+use super::rpc::{Rpc, RpcClient, RpcServer};
 use super::samples::{FaultAction, FaultCommand};
-use super::services::{Flavour, ServiceError, ServiceSet};
 
 /// Capacity of a request's fault text and of a reply's text (bytes).
 pub const INJECT_TEXT_LEN: usize = 400;
@@ -55,18 +51,12 @@ pub struct InjectReply {
 }
 
 fn pack(s: &str) -> ([u8; INJECT_TEXT_LEN], u16) {
-    let mut b = [0u8; INJECT_TEXT_LEN];
-    let mut n = s.len().min(INJECT_TEXT_LEN);
-    while !s.is_char_boundary(n) {
-        n -= 1;
-    }
-    b[..n].copy_from_slice(&s.as_bytes()[..n]);
+    let (b, n) = super::rpc::pack::<INJECT_TEXT_LEN>(s);
     (b, n as u16)
 }
 
 fn unpack(b: &[u8; INJECT_TEXT_LEN], len: u16) -> &str {
-    let n = usize::from(len).min(INJECT_TEXT_LEN);
-    std::str::from_utf8(&b[..n]).unwrap_or("(not UTF-8)")
+    super::rpc::unpack(b, usize::from(len))
 }
 
 impl InjectRequest {
@@ -145,108 +135,17 @@ impl FaultCommand {
     }
 }
 
-type Factory = iceoryx2::service::port_factory::request_response::PortFactory<
-    Flavour,
-    InjectRequest,
-    (),
-    InjectReply,
-    (),
->;
+/// The `inject` service: [`InjectRequest`] in, [`InjectReply`] out.
+pub struct Inject;
 
-fn open(set: &ServiceSet) -> Result<(String, Factory), ServiceError> {
-    let service = format!("{}/inject", set.service_prefix());
-    let err = |what: String| ServiceError::Service {
-        service: service.clone(),
-        what,
-    };
-    let name =
-        ServiceName::new(&service).map_err(|e| err(format!("invalid service name: {e:?}")))?;
-    let factory = set
-        .iox_node()
-        .service_builder(&name)
-        .request_response::<InjectRequest, InjectReply>()
-        .open_or_create()
-        .map_err(|e| err(format!("opening the request-response service: {e}")))?;
-    Ok((service, factory))
+impl Rpc for Inject {
+    const NAME: &'static str = "inject";
+    type Request = InjectRequest;
+    type Reply = InjectReply;
 }
 
 /// The supervisor's end of the `inject` service.
-pub struct InjectServer {
-    server: Server<Flavour, InjectRequest, (), InjectReply, ()>,
-    _factory: Factory,
-}
-
-impl InjectServer {
-    /// Opens the service of `set`'s run and its server.
-    pub fn open(set: &ServiceSet) -> Result<Self, ServiceError> {
-        let (service, factory) = open(set)?;
-        let server = factory
-            .server_builder()
-            .create()
-            .map_err(|e| ServiceError::Service {
-                service,
-                what: format!("creating the server: {e}"),
-            })?;
-        Ok(Self {
-            server,
-            _factory: factory,
-        })
-    }
-
-    /// Answers every pending request with `handle`; returns how many.
-    pub fn serve(&mut self, mut handle: impl FnMut(&InjectRequest) -> InjectReply) -> usize {
-        let mut n = 0;
-        while let Ok(Some(active)) = self.server.receive() {
-            let reply = handle(&active);
-            let _ = active.send_copy(reply);
-            n += 1;
-        }
-        n
-    }
-}
+pub type InjectServer = RpcServer<Inject>;
 
 /// The client's end: `valhil inject`.
-pub struct InjectClient {
-    client: Client<Flavour, InjectRequest, (), InjectReply, ()>,
-    _factory: Factory,
-}
-
-impl InjectClient {
-    /// Opens the `inject` service of `set`'s run.
-    pub fn open(set: &ServiceSet) -> Result<Self, ServiceError> {
-        let (service, factory) = open(set)?;
-        let client = factory
-            .client_builder()
-            .create()
-            .map_err(|e| ServiceError::Service {
-                service,
-                what: format!("creating the client: {e}"),
-            })?;
-        Ok(Self {
-            client,
-            _factory: factory,
-        })
-    }
-
-    /// Sends `request` and waits up to `timeout` for the reply; `None` when none came (no
-    /// supervisor serves this run).
-    pub fn request(
-        &self,
-        request: InjectRequest,
-        timeout: Duration,
-    ) -> Result<Option<InjectReply>, String> {
-        let pending = self
-            .client
-            .send_copy(request)
-            .map_err(|e| format!("sending the request: {e}"))?;
-        let t0 = Instant::now();
-        while t0.elapsed() < timeout {
-            match pending.receive() {
-                Ok(Some(r)) => return Ok(Some(*r)),
-                Ok(None) => std::thread::sleep(Duration::from_millis(5)),
-                Err(e) => return Err(format!("receiving the reply: {e}")),
-            }
-        }
-        Ok(None)
-    }
-}
+pub type InjectClient = RpcClient<Inject>;

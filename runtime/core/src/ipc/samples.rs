@@ -79,6 +79,8 @@ pub enum SampleKind {
     FaultCommand,
     /// [`RunStatus`].
     Status,
+    /// [`ParamChange`].
+    Param,
 }
 
 /// What every valhil sample offers: its kind, producer timestamp and sequence number.
@@ -255,6 +257,7 @@ macro_rules! wire_codes {
         }
     };
 }
+pub(crate) use wire_codes;
 
 wire_codes! {
     /// [`SetpointSample::phase`]: the mission phase on the wire.
@@ -637,6 +640,9 @@ wire_codes! {
         NodeStalled = 40,
         /// The actuators refused commands from a control node the supervisor did not start.
         ForeignCommand = 41,
+        /// A live parameter changed (`valhil param set`): the key, the old and the new value;
+        /// or a change was refused.
+        Param = 42,
     }
 }
 
@@ -975,6 +981,49 @@ impl fmt::Debug for FaultCommand {
             .field("sequence", &self.sequence)
             .field("action", &FaultAction::from_code(self.action))
             .field("text", &self.text())
+            .finish()
+    }
+}
+
+/// A live parameter change the supervisor forwards to the node that applies it (`params`
+/// stream, `valhil param set`): the key and its new value, already checked against the run's
+/// config ([`crate::params::set`]). See [`crate::ipc::param`].
+#[derive(Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("valhil::ParamChange")]
+pub struct ParamChange {
+    /// Producer `CLOCK_MONOTONIC` time (ns).
+    pub timestamp_ns: u64,
+    /// Producer sequence number.
+    pub sequence: u64,
+    /// The new value.
+    pub value: f64,
+    /// Bytes of `key` used.
+    pub len: u8,
+    /// The dotted config key (UTF-8); see [`ParamChange::key`].
+    pub key: [u8; crate::params::PARAM_KEY_LEN],
+}
+impl_sample!(ParamChange, Param);
+
+impl Default for ParamChange {
+    fn default() -> Self {
+        Self {
+            timestamp_ns: 0,
+            sequence: 0,
+            value: 0.0,
+            len: 0,
+            key: [0; crate::params::PARAM_KEY_LEN],
+        }
+    }
+}
+
+impl fmt::Debug for ParamChange {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("ParamChange")
+            .field("timestamp_ns", &self.timestamp_ns)
+            .field("sequence", &self.sequence)
+            .field("key", &self.key())
+            .field("value", &self.value)
             .finish()
     }
 }

@@ -40,7 +40,9 @@
 //! | stream | publishers | history | sample |
 //! |---|---|---|---|
 //! | `state`, `setpoint`, `command`, `feedback`, `truth` (the data path) | 1 | [`DATA_PATH_HISTORY`] (0) | see [`Stream::kind`] |
-//! | `health/<node>`, `status`, `faults` | 1 | [`STREAM_HISTORY`] (1) | see [`Stream::kind`] |
+//! | `health/<node>`, `status` | 1 | [`STREAM_HISTORY`] (1) | see [`Stream::kind`] |
+//! | `faults` | 1 | 0: a restarted plant reads the run's faults from the run folder ([`crate::faults::write_run_faults`]) | [`FaultCommand`](crate::ipc::samples::FaultCommand) |
+//! | `params` | 1 | 0: a restarted control node reads the run's changes from the run folder ([`crate::params::write_changes`]) | [`ParamChange`](crate::ipc::samples::ParamChange) |
 //! | `operator` | [`MAX_EVENT_PUBLISHERS`] | 0: a request is never replayed to a late joiner | [`OperatorCommand`](crate::ipc::samples::OperatorCommand) |
 //! | `events` | [`MAX_EVENT_PUBLISHERS`] | [`EVENT_HISTORY`] | [`Event`](crate::ipc::samples::Event) |
 //!
@@ -172,6 +174,9 @@ pub enum Stream {
     /// `status`: [`RunStatus`](crate::ipc::samples::RunStatus), the supervisor's view of the
     /// run (process states, restarts, bus load), for `valhil top`.
     Status,
+    /// `params`: [`ParamChange`](crate::ipc::samples::ParamChange), live parameter changes
+    /// the supervisor forwards to the control node (`valhil param set`).
+    Params,
 }
 
 impl Stream {
@@ -194,6 +199,7 @@ impl Stream {
             Self::Operator => "operator".into(),
             Self::Faults => "faults".into(),
             Self::Status => "status".into(),
+            Self::Params => "params".into(),
         }
     }
 
@@ -210,6 +216,7 @@ impl Stream {
             Self::Operator => SampleKind::Operator,
             Self::Faults => SampleKind::FaultCommand,
             Self::Status => SampleKind::Status,
+            Self::Params => SampleKind::Param,
         }
     }
 
@@ -231,6 +238,12 @@ impl Stream {
             // A request is acted on when it is sent, never handed to a node that starts later
             // (a restarted actuators node armed by an arm request from before it started).
             Self::Operator => 0,
+            // A restarted plant reads the run's faults from the run folder, whole
+            // (crate::faults::write_run_faults); a replayed last command would be a stale one.
+            Self::Faults => 0,
+            // Likewise: a restarted control node reads the run's changes from the run folder
+            // (crate::params::write_changes).
+            Self::Params => 0,
             _ => STREAM_HISTORY,
         }
     }
@@ -982,6 +995,12 @@ impl<T: Sample> SampleSubscriber<T> {
         self.stats.received += 1;
         self.last = Some(value);
         Ok(Some(value))
+    }
+
+    /// Takes the oldest sample off the queue (`None`: nothing is waiting): a consumer that must
+    /// see every sample, one per tick (the control node's parameter changes).
+    pub fn oldest(&mut self) -> Result<Option<T>, ServiceError> {
+        self.next()
     }
 
     /// Drains the queue and returns only the newest sample, or `None` when nothing arrived

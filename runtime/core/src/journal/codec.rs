@@ -5,7 +5,8 @@
 //! field, and nothing else. [`Fields::visit`] names each scalar for the replay's comparison.
 
 use crate::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, EscHealth, SetpointSample, StateEstimate, TicHealth,
+    ActuatorCommand, ActuatorFeedback, EscHealth, ParamChange, SetpointSample, StateEstimate,
+    TicHealth,
 };
 use crate::rtloop::Tick;
 
@@ -242,6 +243,13 @@ struct_fields!(ActuatorCommand {
     incarnation_token: u64,
     source_timestamp_ns: u64,
 });
+struct_fields!(ParamChange {
+    timestamp_ns: u64,
+    sequence: u64,
+    value: f64,
+    len: u8,
+    key: [u8; crate::params::PARAM_KEY_LEN],
+});
 struct_fields!(SetpointSample {
     timestamp_ns: u64,
     sequence: u64,
@@ -270,6 +278,7 @@ mod tests {
         check::<ActuatorFeedback>(4);
         check::<ActuatorCommand>(1);
         check::<SetpointSample>(1);
+        check::<ParamChange>(1);
         assert_eq!(StateEstimate::SIZE, std::mem::size_of::<StateEstimate>());
     }
 

@@ -31,8 +31,9 @@
 //!
 //! A control record's payload is the [`Tick`] (7 × u64: index, seq, deadline (scheduled)
 //! and wake (actual) time, skipped, period, start), then the `state` input (a presence byte,
-//! 0 or 1, then the sample when present), the `feedback` input (likewise) and the output (a
-//! presence byte, then the command and the setpoint). Samples are stored field by field in
+//! 0 or 1, then the sample when present), the `feedback` input (likewise), the `param` input (a
+//! live parameter change, likewise; since format version 3) and the output (a presence byte,
+//! then the command and the setpoint). Samples are stored field by field in
 //! declaration order without padding ([`codec`]), so a record holds every bit of every field.
 //!
 //! Recording never blocks the loop: [`JournalWriter::push`] copies the record into a
@@ -76,7 +77,9 @@ use std::time::Duration;
 use crossbeam::queue::ArrayQueue;
 
 use crate::config::Config;
-use crate::ipc::samples::{ActuatorCommand, ActuatorFeedback, SetpointSample, StateEstimate};
+use crate::ipc::samples::{
+    ActuatorCommand, ActuatorFeedback, ParamChange, SetpointSample, StateEstimate,
+};
 use crate::nodes::control::{ControlInput, ControlOutput};
 use crate::rtloop::Tick;
 use codec::{Fields, Reader};
@@ -84,7 +87,7 @@ use codec::{Fields, Reader};
 /// The journal's magic bytes.
 pub const MAGIC: [u8; 8] = *b"VALHILJ\0";
 /// The format version this valhil writes and reads.
-pub const FORMAT_VERSION: u16 = 2;
+pub const FORMAT_VERSION: u16 = 3;
 /// Header flag: the writer closed the journal.
 pub const FLAG_CLOSED: u16 = 1;
 /// Header flag: records were dropped because the ring was full.
@@ -365,6 +368,7 @@ impl ControlRecord {
         self.tick.put(out);
         put_opt(&self.input.state, out);
         put_opt(&self.input.feedback, out);
+        put_opt(&self.input.param, out);
         match &self.output {
             Some(o) => {
                 out.push(1);
@@ -381,6 +385,7 @@ impl ControlRecord {
         let tick = Tick::get(&mut r).ok_or("the tick runs past the record's end")?;
         let state = get_opt::<StateEstimate>(&mut r, "input `state`")?;
         let feedback = get_opt::<ActuatorFeedback>(&mut r, "input `feedback`")?;
+        let param = get_opt::<ParamChange>(&mut r, "input `param`")?;
         let output = match get_opt::<ActuatorCommand>(&mut r, "output `command`")? {
             Some(command) => {
                 let setpoint = SetpointSample::get(&mut r)
@@ -397,7 +402,11 @@ impl ControlRecord {
         }
         Ok(Self {
             tick,
-            input: ControlInput { state, feedback },
+            input: ControlInput {
+                state,
+                feedback,
+                param,
+            },
             output,
         })
     }

@@ -8,8 +8,8 @@ use valhil_controllers::mission::Mission;
 
 use crate::config::{Config, Schedule, controller_airframe, vehicle_constants};
 use crate::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, EventCode, EventLevel, PhaseCode, SetpointSample,
-    StateEstimate,
+    ActuatorCommand, ActuatorFeedback, EventCode, EventLevel, ParamChange, PhaseCode,
+    SetpointSample, StateEstimate,
 };
 use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream, StreamWaiter, StreamWaker};
 use crate::journal::{ControlRecord, JournalHeader, JournalWriter};
@@ -40,6 +40,8 @@ pub struct ControlInput {
     pub state: Option<StateEstimate>,
     /// From `feedback`.
     pub feedback: Option<ActuatorFeedback>,
+    /// From `params`: the oldest live parameter change not applied yet (one per tick).
+    pub param: Option<ParamChange>,
 }
 
 /// What one control tick publishes.
@@ -71,6 +73,8 @@ fn to_ctl_state(s: &StateEstimate) -> CtlState {
 /// same), bounded by [`TRIGGERED_DT_RANGE_S`].
 #[derive(Debug)]
 pub struct ControlNode {
+    /// The config the controller flies with, live parameter changes included.
+    cfg: Config,
     fc: FlightController,
     mission: Mission,
     dt_s: f64,
@@ -98,6 +102,7 @@ impl Node for ControlNode {
             &cfg.control,
         )?;
         Ok(Self {
+            cfg: cfg.clone(),
             fc,
             mission: Mission::new(cfg.mission.clone())?,
             dt_s: 1.0 / cfg.run.rates.control_hz,
@@ -114,9 +119,12 @@ impl Node for ControlNode {
         &mut self,
         tick: &Tick,
         input: ControlInput,
-        _: &mut dyn EventSink,
+        events: &mut dyn EventSink,
     ) -> Result<Option<ControlOutput>> {
         let now = tick.wake_ns;
+        if let Some(p) = input.param {
+            self.apply_param(tick, &p, events);
+        }
         if let Some(s) = input.state {
             self.last_state = Some(s);
         }
@@ -187,12 +195,60 @@ impl Node for ControlNode {
     }
 }
 
-/// The control node's streams: it reads `state` and `feedback` and publishes `command` and
-/// `setpoint`.
+impl ControlNode {
+    /// The config the node flies with (its start config with the live changes applied).
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// Applies a live parameter change at this tick's boundary, bumplessly
+    /// ([`FlightController::retune`]), and reports it: the key, the old and the new value, as an
+    /// `Info` event ([`EventCode::Param`]); a change the node's config refuses (it was checked
+    /// by the supervisor against the same config, so only a mismatch of the two gets here) is
+    /// an `Error` event and changes nothing.
+    fn apply_param(&mut self, tick: &Tick, p: &ParamChange, events: &mut dyn EventSink) {
+        let key = p.key();
+        let old = crate::params::get(&self.cfg, key).map_err(|e| e.to_string());
+        let applied = crate::params::set(&self.cfg, key, p.value)
+            .map_err(|e| e.to_string())
+            .and_then(|new| {
+                let loops = self.fc.retune(&new.control).map_err(|e| e.to_string())?;
+                Ok((new, loops))
+            });
+        match (old, applied) {
+            (Ok(old), Ok((new, loops))) => {
+                self.cfg = new;
+                events.event(
+                    EventLevel::Info,
+                    EventCode::Param,
+                    &format!(
+                        "param {key}: {old} -> {} at tick {} ({})",
+                        p.value,
+                        tick.index,
+                        if loops.is_empty() {
+                            "no change".to_string()
+                        } else {
+                            format!("bumpless: {}", loops.join(", "))
+                        }
+                    ),
+                );
+            }
+            (Err(e), _) | (_, Err(e)) => events.event(
+                EventLevel::Error,
+                EventCode::Param,
+                &format!("param {key} = {} refused: {e}", p.value),
+            ),
+        }
+    }
+}
+
+/// The control node's streams: it reads `state`, `feedback` and `params` and publishes
+/// `command` and `setpoint`.
 /// With `run.journal`, it also journals every tick (see [`crate::journal`]).
 pub struct ControlPorts {
     state: SampleSubscriber<StateEstimate>,
     feedback: SampleSubscriber<ActuatorFeedback>,
+    params: SampleSubscriber<ParamChange>,
     command: SamplePublisher<ActuatorCommand>,
     setpoint: SamplePublisher<SetpointSample>,
     journal: Option<JournalWriter>,
@@ -210,6 +266,7 @@ impl Ports<ControlNode> for ControlPorts {
         let input = ControlInput {
             state,
             feedback: self.feedback.latest().ok().flatten(),
+            param: self.params.oldest().ok().flatten(),
         };
         self.last_input = input;
         input
@@ -299,7 +356,30 @@ pub fn journal_path(run_dir: Option<&std::path::Path>, incarnation: u64) -> std:
 /// [`crate::nodes::run`]).
 pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
     let (incarnation, token) = crate::supervision::control_identity_from_env()?;
-    let node = ControlNode::new(&ctx.cfg, ControlIdentity { incarnation, token })?;
+    // Subscribed before the run's changes are read: the supervisor records a change before it
+    // forwards it, so each one is in the file, on the stream, or both (applied twice, to the
+    // same value: the second changes nothing).
+    let params = ctx.services.subscriber::<ParamChange>(Stream::Params)?;
+    let cfg = match std::env::var_os(crate::params::RUN_PARAMS_ENV) {
+        Some(path) => {
+            let path = std::path::PathBuf::from(path);
+            let (cfg, n) =
+                crate::params::apply_changes(&ctx.cfg, &path).map_err(anyhow::Error::msg)?;
+            if n > 0 {
+                ctx.event(
+                    EventLevel::Info,
+                    EventCode::Param,
+                    &format!(
+                        "{n} live parameter changes of this run applied from {}",
+                        path.display()
+                    ),
+                );
+            }
+            cfg
+        }
+        None => ctx.cfg.clone(),
+    };
+    let node = ControlNode::new(&cfg, ControlIdentity { incarnation, token })?;
     let journal = if ctx.cfg.run.journal {
         let dir = std::env::var_os(crate::journal::RUN_DIR_ENV).map(std::path::PathBuf::from);
         let path = journal_path(dir.as_deref(), incarnation);
@@ -308,7 +388,7 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
                 format!("creating {} (config key run.journal)", parent.display())
             })?;
         }
-        let header = JournalHeader::new(NodeName::Control.name(), incarnation, &ctx.cfg)?;
+        let header = JournalHeader::new(NodeName::Control.name(), incarnation, &cfg)?;
         let w = JournalWriter::create(&path, header, crate::journal::DEFAULT_RING_RECORDS)
             .context("config key run.journal")?;
         ctx.event(
@@ -324,6 +404,7 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
     let ports = ControlPorts {
         state: s.newest_subscriber::<StateEstimate>(Stream::State)?,
         feedback: s.newest_subscriber::<ActuatorFeedback>(Stream::Feedback)?,
+        params,
         command: s.publisher::<ActuatorCommand>(Stream::Command)?,
         setpoint: s.publisher::<SetpointSample>(Stream::Setpoint)?,
         journal,
@@ -392,6 +473,7 @@ mod tests {
         let input = ControlInput {
             state: Some(state),
             feedback: None,
+            param: None,
         };
         let out = node
             .tick(&tick_at(now), input, &mut events)
@@ -432,6 +514,7 @@ mod tests {
         let input = ControlInput {
             state: Some(state),
             feedback: Some(armed),
+            param: None,
         };
         node.tick(&tick_at(t0), input, &mut events).unwrap();
         // Half a second into the mission, on a fresh state still on the ground.
@@ -443,6 +526,7 @@ mod tests {
         let input = ControlInput {
             state: Some(fresh),
             feedback: None,
+            param: None,
         };
         let out = node
             .tick(&tick_at(t1), input, &mut events)

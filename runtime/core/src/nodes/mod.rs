@@ -101,7 +101,7 @@ pub const NODES: [NodeSpec; 4] = [
         key: "control",
         id: NodeId::Control,
         default_rate_hz: 1000.0,
-        inputs: &[Stream::State, Stream::Feedback],
+        inputs: &[Stream::State, Stream::Feedback, Stream::Params],
         outputs: &[Stream::Command, Stream::Setpoint],
         simulated_only: false,
     },
@@ -645,14 +645,17 @@ mod tests {
     }
 
     /// Every stream a node reads is published by exactly one node of the table, except the
-    /// operator's commands, which come from `valhil arm`/`disarm`, and the live faults, which
-    /// the supervisor forwards from `valhil inject`.
+    /// operator's commands, which come from `valhil arm`/`disarm`, and the live faults and
+    /// parameter changes, which the supervisor forwards from `valhil inject` and `valhil param`.
     #[test]
     fn every_input_stream_has_one_producer() {
         for spec in &NODES {
             for input in spec.inputs {
                 let producers = NODES.iter().filter(|p| p.outputs.contains(input)).count();
-                let expected = usize::from(!matches!(input, Stream::Operator | Stream::Faults));
+                let expected = usize::from(!matches!(
+                    input,
+                    Stream::Operator | Stream::Faults | Stream::Params
+                ));
                 assert_eq!(producers, expected, "{} reads {input}", spec.key);
             }
         }

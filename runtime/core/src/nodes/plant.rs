@@ -182,6 +182,20 @@ pub fn bus_fault(kind: &FaultKind) -> Option<BusFault> {
 }
 
 impl<B: CanBus, A: ArmBoards> PlantNode<B, A> {
+    /// Replaces the config's `[[faults]]` by the run's list as the supervisor keeps it
+    /// ([`crate::faults::write_run_faults`]): the config's faults with every injection and
+    /// clear so far. Call it before the node starts; the node faults in it are left to the
+    /// supervisor, as in the config's list.
+    pub fn with_run_faults(mut self, faults: Vec<Fault>) -> Self {
+        self.faults = FaultSchedule::new(faults, |f| f.kind.class() != TargetClass::Node);
+        self
+    }
+
+    /// The schedule of the faults this plant applies.
+    pub fn faults(&self) -> &FaultSchedule {
+        &self.faults
+    }
+
     /// Starts or ends one fault on the bus, a device or the airframe.
     fn apply(&mut self, t: &Transition, now_ns: u64, t_s: f64) -> Result<()> {
         let f: &Fault = &t.fault;
@@ -318,7 +332,9 @@ impl<B: CanBus, A: ArmBoards> Node for PlantNode<B, A> {
             match FaultAction::from_code(c.action) {
                 Some(FaultAction::Clear) => due.extend(self.faults.clear()),
                 Some(FaultAction::Start) => match crate::faults::live_fault(c.text()) {
-                    Ok(f) => self.faults.push(f),
+                    Ok(f) => {
+                        self.faults.push(f);
+                    }
                     Err(e) => events.event(
                         EventLevel::Error,
                         EventCode::Fault,
@@ -555,5 +571,19 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ProcessPlant, PlantPorts)> {
     )?;
     let truth = ctx.services.publisher::<PlantTruth>(Stream::Truth)?;
     let faults = ctx.services.subscriber::<FaultCommand>(Stream::Faults)?;
+    // Read after subscribing: the supervisor writes the file before it forwards an injection,
+    // so each one is in the file, on the stream, or both (the schedule keeps one).
+    let node = match std::env::var_os(crate::faults::RUN_FAULTS_ENV) {
+        Some(path) => {
+            let path = std::path::Path::new(&path);
+            let faults = crate::faults::read_run_faults(path).map_err(anyhow::Error::msg)?;
+            for (i, f) in faults.iter().enumerate() {
+                crate::faults::check_applicable(&ctx.cfg, f)
+                    .map_err(|why| anyhow::anyhow!("{}: faults[{i}]: {why}", path.display()))?;
+            }
+            node.with_run_faults(faults)
+        }
+        None => node,
+    };
     Ok((node, PlantPorts { truth, faults }))
 }

@@ -25,6 +25,7 @@ pub mod buslock;
 pub mod canlog;
 pub mod check;
 pub mod operator;
+pub mod params;
 mod process;
 pub mod summary;
 mod supervise;

@@ -85,10 +85,14 @@ pub(super) struct Spawner {
     pub(super) secret: u64,
     /// Incarnations of the control node started so far.
     pub(super) control_incarnations: u64,
-    /// The run folder (the control node's journal goes there).
+    /// The run folder (the control node's journal goes there, and the plant reads the run's
+    /// faults from it: [`crate::faults::write_run_faults`]).
     pub(super) run_dir: PathBuf,
     /// The run's start (`CLOCK_MONOTONIC` ns), handed to every node ([`crate::faults`]).
     pub(super) run_start_ns: u64,
+    /// The run's live parameter changes (the control node applies them at start:
+    /// [`crate::params::write_changes`]).
+    pub(super) params_file: PathBuf,
 }
 
 impl Spawner {
@@ -112,8 +116,16 @@ impl Spawner {
             .env(crate::faults::RUN_START_ENV, self.run_start_ns.to_string())
             .env_remove(sv::COMMAND_SECRET_ENV)
             .env_remove(sv::CONTROL_INCARNATION_ENV)
-            .env_remove(sv::CONTROL_TOKEN_ENV);
+            .env_remove(sv::CONTROL_TOKEN_ENV)
+            .env_remove(crate::faults::RUN_FAULTS_ENV)
+            .env_remove(crate::params::RUN_PARAMS_ENV);
         match name {
+            NodeName::Plant => {
+                cmd.env(
+                    crate::faults::RUN_FAULTS_ENV,
+                    self.run_dir.join(crate::faults::RUN_FAULTS_FILE),
+                );
+            }
             NodeName::Actuators => {
                 cmd.env(sv::COMMAND_SECRET_ENV, self.secret.to_string());
             }
@@ -124,7 +136,8 @@ impl Spawner {
                         sv::CONTROL_TOKEN_ENV,
                         sv::incarnation_token(self.secret, n).to_string(),
                     )
-                    .env(crate::journal::RUN_DIR_ENV, &self.run_dir);
+                    .env(crate::journal::RUN_DIR_ENV, &self.run_dir)
+                    .env(crate::params::RUN_PARAMS_ENV, &self.params_file);
             }
             _ => {}
         }

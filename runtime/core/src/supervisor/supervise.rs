@@ -154,6 +154,28 @@ fn collect_health(
     }
 }
 
+/// Every fault of the run, scheduled or injected (what a live injection must not overlap),
+/// and the run folder's copy of the list for a restarted plant
+/// ([`crate::faults::write_run_faults`]).
+struct KnownFaults {
+    faults: Vec<Fault>,
+    file: std::path::PathBuf,
+}
+
+impl KnownFaults {
+    /// Writes the list, with `extra` at its end when given, to the run folder.
+    fn write(&self, extra: Option<&Fault>) -> std::io::Result<()> {
+        match extra {
+            None => crate::faults::write_run_faults(&self.file, &self.faults),
+            Some(f) => {
+                let mut with = self.faults.clone();
+                with.push(f.clone());
+                crate::faults::write_run_faults(&self.file, &with)
+            }
+        }
+    }
+}
+
 /// Answers one `inject` request (see [`crate::ipc::inject`]): a clear ends every fault (node
 /// faults here, the others in the plant); a fault is read with the config's parser, started
 /// `at_s` from now, checked against this run and against the faults its target already has,
@@ -163,19 +185,30 @@ fn handle_inject(
     req: &InjectRequest,
     now_run_s: f64,
     cfg: &Config,
-    known: &mut Vec<Fault>,
+    known: &mut KnownFaults,
     node_faults: &mut FaultSchedule,
     faults_pub: &mut SamplePublisher<FaultCommand>,
     cleared: &mut Vec<Transition>,
 ) -> InjectReply {
     match FaultAction::from_code(req.action) {
         Some(FaultAction::Clear) => {
-            let n = crate::faults::end_all(known, now_run_s);
+            let n = crate::faults::end_all(&mut known.faults, now_run_s);
             cleared.extend(node_faults.clear());
+            // A clear is the safe direction: it goes out even when the file cannot be written.
+            let recorded = known.write(None);
             if faults_pub.publish_stamped(FaultCommand::clear()).is_err() {
                 return InjectReply::new(false, "could not reach the plant (faults stream)");
             }
-            InjectReply::new(true, &format!("cleared: {n} active faults ended"))
+            match recorded {
+                Ok(()) => InjectReply::new(true, &format!("cleared: {n} active faults ended")),
+                Err(e) => InjectReply::new(
+                    true,
+                    &format!(
+                        "cleared: {n} active faults ended, but writing {} failed ({e}): a restarted plant would apply them again",
+                        known.file.display()
+                    ),
+                ),
+            }
         }
         Some(FaultAction::Start) => {
             let mut spec: FaultSpec = match toml::from_str(req.text()) {
@@ -190,7 +223,7 @@ fn handle_inject(
             if let Err(why) = check_applicable(cfg, &f) {
                 return InjectReply::new(false, &why);
             }
-            if let Some(g) = known.iter().find(|g| {
+            if let Some(g) = known.faults.iter().find(|g| {
                 g.target == f.target
                     && valhil_drivers::faults::slot(&g.kind)
                         == valhil_drivers::faults::slot(&f.kind)
@@ -216,22 +249,56 @@ fn handle_inject(
                     |e| format!(" to {e:.3} s")
                 )
             );
-            if f.kind.class() == TargetClass::Node {
-                node_faults.push(f.clone());
+            // What the plant is sent (a node fault stays here).
+            let text = if f.kind.class() == TargetClass::Node {
+                None
             } else {
-                let text = match toml::to_string(&spec) {
-                    Ok(t) => t,
+                match toml::to_string(&f.to_spec()) {
+                    Ok(t) if t.len() <= crate::ipc::inject::INJECT_TEXT_LEN => Some(t),
+                    Ok(t) => {
+                        return InjectReply::new(
+                            false,
+                            &format!(
+                                "internal: the fault takes {} bytes, the faults stream carries {}",
+                                t.len(),
+                                crate::ipc::inject::INJECT_TEXT_LEN
+                            ),
+                        );
+                    }
                     Err(e) => return InjectReply::new(false, &format!("internal: {e}")),
-                };
-                if faults_pub
-                    .publish_stamped(FaultCommand::start(&text))
-                    .is_err()
-                {
-                    return InjectReply::new(false, "could not reach the plant (faults stream)");
+                }
+            };
+            // Recorded before it is forwarded, so that a plant starting now finds it in the
+            // file or on the stream; a fault that cannot be recorded is not applied.
+            if let Err(e) = known.write(Some(&f)) {
+                return InjectReply::new(
+                    false,
+                    &format!(
+                        "could not record the fault in {}: {e}",
+                        known.file.display()
+                    ),
+                );
+            }
+            match text {
+                None => {
+                    node_faults.push(f.clone());
+                }
+                Some(text) => {
+                    if faults_pub
+                        .publish_stamped(FaultCommand::start(&text))
+                        .is_err()
+                    {
+                        // Not applied: the file goes back to what the run has.
+                        let _ = known.write(None);
+                        return InjectReply::new(
+                            false,
+                            "could not reach the plant (faults stream)",
+                        );
+                    }
                 }
             }
             let d = f.describe();
-            known.push(f);
+            known.faults.push(f);
             InjectReply::new(true, &format!("{d} {when}"))
         }
         None => InjectReply::new(false, &format!("unknown action {}", req.action)),
@@ -404,12 +471,23 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let config_faults = run_faults(&cfg)
         .map_err(anyhow::Error::msg)
         .context(StartRefused)?;
-    // Every fault of the run, scheduled or injected: what a live injection must not overlap.
-    let mut known_faults = config_faults.clone();
+    // Every fault of the run, scheduled or injected: what a live injection must not overlap,
+    // and, in the run folder, what a restarted plant applies (crate::faults::write_run_faults).
+    let mut known_faults = KnownFaults {
+        faults: config_faults.clone(),
+        file: run_dir.join(crate::faults::RUN_FAULTS_FILE),
+    };
+    known_faults
+        .write(None)
+        .with_context(|| format!("writing {}", known_faults.file.display()))
+        .context(StartRefused)?;
     let mut node_faults =
         FaultSchedule::new(config_faults, |f| f.kind.class() == TargetClass::Node);
     let mut inject_server = InjectServer::open(&services)?;
     let mut faults_pub = services.publisher::<FaultCommand>(Stream::Faults)?;
+    // Live parameters (`valhil param`), recorded in the run folder for a restarted control node.
+    let mut live_params =
+        super::params::LiveParams::open(&services, &cfg, &run_dir).context(StartRefused)?;
     let mut status_pub = services.publisher::<RunStatus>(Stream::Status)?;
     let mut event_log: Vec<EventRecord> = Vec::new();
     let mut events_dropped = 0u64;
@@ -428,6 +506,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         secret: crate::supervision::new_secret(),
         control_incarnations: 0,
         run_dir: run_dir.clone(),
+        params_file: live_params.file().to_path_buf(),
     };
     let want_pty = cfg.run.tic.ports.iter().any(|p| p == "emulated");
     let mut procs: Vec<NodeProc> = Vec::new();
@@ -503,6 +582,8 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             );
             reply
         });
+        // Live parameters: checked, recorded and forwarded, or refused with the reason.
+        live_params.serve(now_run_s, |line| eprintln!("{line}"));
         // Node faults (the plant applies the others): signals to the node's process.
         let due = node_faults.due(run_time_s(
             valhil_drivers::can::monotonic_ns(),

@@ -1,0 +1,157 @@
+//! Live parameters of a real multi-process run (`valhil param`), observed from outside: the
+//! tool's replies and exit statuses, the run's event log on stderr, the control node's
+//! journal, a restarted control node, and `valhil replay`. The controller-level property (a
+//! bumpless change that changes the response) is tested in the controllers crate
+//! (`cascade::tests::a_retuned_roll_gain_changes_the_response_without_a_step`).
+
+use std::path::{Path, PathBuf};
+
+use valhil_core::journal::Journal;
+use valhil_core::journal::replay::journal_config;
+use valhil_tests::run::{Run, scratch, serial, unique, valhil, wait_for, write_config};
+
+/// `valhil param ARGS --prefix P`: exit code, stdout and stderr.
+fn param(prefix: &str, args: &[&str], dir: &Path) -> (Option<i32>, String, String) {
+    let mut a = vec!["param", args[0], "--prefix", prefix];
+    a.extend_from_slice(&args[1..]);
+    let out = valhil(&a, dir);
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// A hovering run: `list` and `get` answer, a roll gain set mid-flight is applied by the
+/// control node (its event names the old and the new value), refused keys and values say why
+/// with exit status 1; a control node killed afterwards and restarted starts with the new gain
+/// (from the run folder's `params.toml`); the first incarnation's journal holds the change at
+/// one tick and both journals replay to zero differences.
+#[test]
+fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
+    let _one = serial();
+    let dir = scratch("params-live");
+    let prefix = unique("prm");
+    let cfg = write_config(
+        &dir,
+        "p.toml",
+        &format!(
+            "[run]\nprefix = '{prefix}'\npayload_kg = 0.5\nauto_arm = true\nsimulated_plant = true\n\
+             restart = 'on_failure'\nstop_on_crash = false\njournal = true\n[run.tic]\nports = ['emulated']\n\
+             [mission]\naltitude_m = 2.0\nwaypoints_m = [[0.0, 0.0]]\nhold_s = 60.0\n"
+        ),
+    );
+    let mut run = Run::builder(&dir)
+        .args(["--duration", "60"])
+        .bus(&format!("shm:{prefix}"))
+        .config(&cfg)
+        .spawn();
+    wait_for("the run to answer valhil param", || {
+        param(&prefix, &["get", "control.val.roll.kp"], &dir).0 == Some(0)
+    });
+    let (code, out, err) = param(&prefix, &["list"], &dir);
+    assert_eq!(code, Some(0), "{err}");
+    assert_eq!(out.lines().count(), 16, "{out}");
+    let roll = out
+        .lines()
+        .find(|l| l.starts_with("control.val.roll.kp "))
+        .unwrap_or_else(|| panic!("{out}"));
+    assert!(
+        roll.contains("= 6 ") && roll.contains("[0, 10000]") && roll.ends_with("(control)"),
+        "{roll}"
+    );
+    assert!(
+        out.contains("control.max_tilt_rad") && out.contains("[0.001, 1.57] rad"),
+        "{out}"
+    );
+    assert!(!out.contains("control.standard."), "{out}");
+    wait_for("the vehicle to arm", || run.log_has("] Info: armed"));
+
+    let (code, out, err) = param(&prefix, &["set", "control.val.roll.kp", "9"], &dir);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(out.starts_with("control.val.roll.kp: 6 -> 9 at "), "{out}");
+    wait_for("the control node to apply the change", || {
+        run.log_has("[control] Info: param control.val.roll.kp: 6 -> 9 at tick ")
+    });
+    let (code, out, _) = param(&prefix, &["get", "control.val.roll.kp"], &dir);
+    assert_eq!((code, out.trim()), (Some(0), "control.val.roll.kp = 9"));
+    for (args, why) in [
+        (
+            &["set", "control.standard.roll.kp", "1"][..],
+            "flies the val airframe",
+        ),
+        (
+            &["set", "run.rates.control_hz", "500"][..],
+            "cannot change while the run flies",
+        ),
+        (
+            &["set", "control.val.roll.kp", "1e9"][..],
+            "outside [0, 10000]",
+        ),
+        (
+            &["set", "control.val.roll.kq", "1"][..],
+            "not a live parameter",
+        ),
+    ] {
+        let (code, _, err) = param(&prefix, args, &dir);
+        assert_eq!(code, Some(1), "{args:?}: {err}");
+        assert!(err.contains(why), "{args:?}: {err}");
+    }
+    let (code, _, err) = param("nosuchrun", &["get", "control.val.roll.kp"], &dir);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("no reply"), "{err}");
+
+    // A control node killed now is restarted with the tuned gain.
+    let inject = valhil(
+        &[
+            "inject",
+            "--prefix",
+            prefix.as_str(),
+            "node_kill",
+            "control",
+        ],
+        &dir,
+    );
+    assert!(
+        inject.status.success(),
+        "{}",
+        String::from_utf8_lossy(&inject.stderr)
+    );
+    wait_for(
+        "the restarted control node to apply the run's change",
+        || run.log_has("[control] Info: 1 live parameter changes of this run applied from "),
+    );
+    let f = run.finish();
+    let s = f.summary();
+    let journals: Vec<PathBuf> = s["journals"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{s}"))
+        .iter()
+        .map(|j| PathBuf::from(j.as_str().unwrap()))
+        .collect();
+    assert_eq!(journals.len(), 2, "{s}");
+    // The killed incarnation's journal was never closed: incomplete, read as such.
+    let first = Journal::open_with(&journals[0], true).unwrap();
+    let changes: Vec<(String, f64)> = first
+        .records
+        .iter()
+        .filter_map(|r| r.input.param.map(|p| (p.key().to_string(), p.value)))
+        .collect();
+    assert_eq!(changes, vec![("control.val.roll.kp".to_string(), 9.0)]);
+    let second = Journal::open(&journals[1]).unwrap();
+    assert_eq!(journal_config(&second).unwrap().control.val.roll.kp, 9.0);
+    for (j, flag) in journals.iter().zip([Some("--allow-incomplete"), None]) {
+        let mut args = vec!["replay", j.to_str().unwrap()];
+        args.extend(flag);
+        let o = valhil(&args, &dir);
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(
+            o.status.success(),
+            "{}: {out}{}",
+            j.display(),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(out.contains("identical"), "{out}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
