@@ -23,6 +23,18 @@ fn hover(prefix: &str) -> String {
     )
 }
 
+/// `valhil inject --prefix P ARGS`: exit code, stdout and stderr.
+fn inject(prefix: &str, args: &[&str], dir: &Path) -> (Option<i32>, String, String) {
+    let mut a = vec!["inject", "--prefix", prefix];
+    a.extend_from_slice(args);
+    let out = valhil(&a, dir);
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
 /// Frames per source node in a candump log.
 fn frames_by_source(path: &Path) -> BTreeMap<u8, u64> {
     let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -257,16 +269,7 @@ fn valhil_inject_applies_refuses_and_clears_on_a_live_run() {
         .bus(&format!("shm:{prefix}"))
         .config(&cfg)
         .spawn();
-    let inject = |args: &[&str]| {
-        let mut a = vec!["inject", "--prefix", prefix.as_str()];
-        a.extend_from_slice(args);
-        let out = valhil(&a, &dir);
-        (
-            out.status.code(),
-            String::from_utf8_lossy(&out.stdout).into_owned(),
-            String::from_utf8_lossy(&out.stderr).into_owned(),
-        )
-    };
+    let inject = |args: &[&str]| inject(&prefix, args, &dir);
     // The run answers once its supervisor serves (a clear changes nothing yet).
     valhil_tests::run::wait_for("the run to answer valhil inject", || {
         inject(&["--clear"]).0 == Some(0)
@@ -342,17 +345,7 @@ fn a_restarted_plant_applies_every_injected_fault_again() {
         .bus(&format!("shm:{prefix}"))
         .config(&cfg)
         .spawn();
-    let inject = |args: &[&str]| {
-        let mut a = vec!["inject", "--prefix", prefix.as_str()];
-        a.extend_from_slice(args);
-        let out = valhil(&a, &dir);
-        let text = format!(
-            "{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-        (out.status.code(), text)
-    };
+    let inject = |args: &[&str]| inject(&prefix, args, &dir);
     valhil_tests::run::wait_for("the run to answer valhil inject", || {
         inject(&["--clear"]).0 == Some(0)
     });
@@ -362,14 +355,14 @@ fn a_restarted_plant_applies_every_injected_fault_again() {
         (&["esc_silent", "esc2"][..], silent),
         (&["sensor_noise", "ahrs", "sigma=0.01"][..], noise),
     ] {
-        let (code, text) = inject(args);
-        assert_eq!(code, Some(0), "{text}");
+        let (code, out, err) = inject(args);
+        assert_eq!(code, Some(0), "{out}{err}");
         valhil_tests::run::wait_for("the plant to report the fault's start", || {
             run.log_has(line)
         });
     }
-    let (code, text) = inject(&["node_kill", "plant"]);
-    assert_eq!(code, Some(0), "{text}");
+    let (code, out, err) = inject(&["node_kill", "plant"]);
+    assert_eq!(code, Some(0), "{out}{err}");
     let count = |run: &mut Run, line: &str| run.text().matches(line).count();
     valhil_tests::run::wait_for("the restarted plant to start both faults again", || {
         count(&mut run, silent) >= 2 && count(&mut run, noise) >= 2

@@ -1,16 +1,10 @@
 //! `valhil inject`: starts a fault in a running run, or ends them all, over the run's
 //! `inject` request-response service (see [`valhil_core::ipc::inject`]).
 
-use std::time::Duration;
-
 use anyhow::{Context, Result};
 use clap::Args;
 use valhil_core::faults::FaultSpec;
-use valhil_core::ipc::inject::{InjectClient, InjectRequest};
-use valhil_core::ipc::services::ServiceSet;
-
-/// How long `valhil inject` waits for the supervisor's reply.
-pub const REPLY_TIMEOUT: Duration = Duration::from_secs(3);
+use valhil_core::ipc::inject::{Inject, InjectRequest};
 
 /// The options of `valhil inject`.
 #[derive(Args)]
@@ -87,21 +81,11 @@ pub fn inject(a: InjectArgs) -> Result<()> {
         };
         InjectRequest::start(&text).map_err(anyhow::Error::msg)?
     };
-    let set = ServiceSet::builder()
-        .prefix(&a.prefix)
-        .node_name("valhil-inject")
-        .clean_on_start(false)
-        .build()
-        .with_context(|| format!("opening the services of run `{}`", a.prefix))?;
-    let client = InjectClient::open(&set)?;
-    match client
-        .request(request, REPLY_TIMEOUT)
-        .map_err(anyhow::Error::msg)?
-    {
+    match crate::ask::ask::<Inject>(&a.prefix, "valhil-inject", request)? {
         None => {
             eprintln!(
                 "valhil inject: no reply within {} s: is a `valhil run` with prefix `{}` running?",
-                REPLY_TIMEOUT.as_secs(),
+                crate::ask::REPLY_TIMEOUT.as_secs(),
                 a.prefix
             );
             std::process::exit(2);

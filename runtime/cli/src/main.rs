@@ -4,6 +4,7 @@
 //! [`run`] (run, node, arm, disarm, clean), [`replay`], [`experiment`] (experiment, tune), [`bench`],
 //! [`emulate`], [`can`], [`config`], [`inject`], [`param`], [`test`] and [`top`].
 
+mod ask;
 mod bench;
 mod can;
 mod config;

@@ -2,15 +2,9 @@
 //! `param` request-response service (see [`valhil_core::params`] and
 //! [`valhil_core::ipc::param`]).
 
-use std::time::Duration;
-
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::{Args, Subcommand};
-use valhil_core::ipc::param::{ParamClient, ParamRequest};
-use valhil_core::ipc::services::ServiceSet;
-
-/// How long `valhil param` waits for the supervisor's reply.
-pub const REPLY_TIMEOUT: Duration = Duration::from_secs(3);
+use valhil_core::ipc::param::{Param, ParamRequest};
 
 /// The options of `valhil param`.
 #[derive(Args)]
@@ -63,21 +57,11 @@ pub fn param(a: ParamArgs) -> Result<()> {
             std::process::exit(2);
         }
     };
-    let set = ServiceSet::builder()
-        .prefix(prefix)
-        .node_name("valhil-param")
-        .clean_on_start(false)
-        .build()
-        .with_context(|| format!("opening the services of run `{prefix}`"))?;
-    let client = ParamClient::open(&set)?;
-    match client
-        .request(request, REPLY_TIMEOUT)
-        .map_err(anyhow::Error::msg)?
-    {
+    match crate::ask::ask::<Param>(prefix, "valhil-param", request)? {
         None => {
             eprintln!(
                 "valhil param: no reply within {} s: is a `valhil run` with prefix `{prefix}` running?",
-                REPLY_TIMEOUT.as_secs(),
+                crate::ask::REPLY_TIMEOUT.as_secs(),
             );
             std::process::exit(2);
         }

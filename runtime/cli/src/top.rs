@@ -20,10 +20,11 @@ use ratatui::style::{Color, Modifier, Style};
 use ratatui::text::{Line, Span};
 use ratatui::widgets::Paragraph;
 use valhil_core::config::Schedule;
-use valhil_core::ipc::inject::{InjectClient, InjectRequest};
-use valhil_core::ipc::param::{ParamClient, ParamRequest};
+use valhil_core::ipc::inject::{Inject, InjectRequest};
+use valhil_core::ipc::param::{Param, ParamRequest};
+
+use crate::ask::{ask, one_line};
 use valhil_core::ipc::samples::{EventLevel, NodeState, PhaseCode, now_ns};
-use valhil_core::ipc::services::ServiceSet;
 use valhil_core::monitor::{Monitor, RunView, live_runs};
 use valhil_lab::command::f64_in;
 
@@ -33,9 +34,6 @@ const POLL_PERIOD: Duration = Duration::from_millis(40);
 
 /// How long an arm or disarm request waits for the actuators to confirm.
 const OPERATOR_TIMEOUT: Duration = Duration::from_secs(5);
-
-/// How long a fault request waits for the supervisor's reply.
-const INJECT_TIMEOUT: Duration = Duration::from_secs(3);
 
 /// The options of `valhil top`.
 #[derive(Args)]
@@ -525,56 +523,18 @@ fn spawn_request(prefix: &str, req: Request, tx: mpsc::Sender<String>) {
                     Err(e) => format!("{e:#}"),
                 }
             }
-            Request::Inject(r) => match inject(&prefix, *r) {
-                Ok(t) => t,
+            Request::Inject(r) => match ask::<Inject>(&prefix, "valhil-top-inject", *r) {
+                Ok(reply) => one_line(reply),
                 Err(e) => format!("inject: {e:#}"),
             },
-            Request::Param(r) => match param(&prefix, *r) {
-                Ok(t) => t,
+            Request::Param(r) => match ask::<Param>(&prefix, "valhil-top-param", *r) {
+                Ok(reply) => one_line(reply),
                 Err(e) => format!("param: {e:#}"),
             },
             Request::None | Request::Quit => return,
         };
         let _ = tx.send(line);
     });
-}
-
-fn inject(prefix: &str, r: InjectRequest) -> Result<String> {
-    let set = ServiceSet::builder()
-        .prefix(prefix)
-        .node_name("valhil-top-inject")
-        .clean_on_start(false)
-        .build()?;
-    let client = InjectClient::open(&set)?;
-    Ok(
-        match client
-            .request(r, INJECT_TIMEOUT)
-            .map_err(anyhow::Error::msg)?
-        {
-            None => format!("no reply within {} s", INJECT_TIMEOUT.as_secs()),
-            Some(r) if r.accepted != 0 => format!("applied: {}", r.text()),
-            Some(r) => format!("refused: {}", r.text()),
-        },
-    )
-}
-
-fn param(prefix: &str, r: ParamRequest) -> Result<String> {
-    let set = ServiceSet::builder()
-        .prefix(prefix)
-        .node_name("valhil-top-param")
-        .clean_on_start(false)
-        .build()?;
-    let client = ParamClient::open(&set)?;
-    Ok(
-        match client
-            .request(r, INJECT_TIMEOUT)
-            .map_err(anyhow::Error::msg)?
-        {
-            None => format!("no reply within {} s", INJECT_TIMEOUT.as_secs()),
-            Some(r) if r.accepted != 0 => format!("applied: {}", r.text()),
-            Some(r) => format!("refused: {}", r.text()),
-        },
-    )
 }
 
 /// `valhil top`.

@@ -11,7 +11,7 @@
 
 use iceoryx2::prelude::*;
 
-use super::rpc::{Rpc, RpcClient, RpcServer};
+use super::rpc::{Answer, Rpc, RpcClient, RpcServer};
 use super::samples::{FaultAction, FaultCommand};
 
 /// Capacity of a request's fault text and of a reply's text (bytes).
@@ -137,6 +137,16 @@ impl FaultCommand {
 
 /// The `inject` service: [`InjectRequest`] in, [`InjectReply`] out.
 pub struct Inject;
+
+impl Answer for InjectReply {
+    fn accepted(&self) -> bool {
+        self.accepted != 0
+    }
+
+    fn text(&self) -> &str {
+        InjectReply::text(self)
+    }
+}
 
 impl Rpc for Inject {
     const NAME: &'static str = "inject";

@@ -10,7 +10,11 @@
 //! let set = ServiceSet::builder().prefix("valhil").node_name("doc").build()?;
 //! let client = ParamClient::open(&set)?;
 //! let reply = client
-//!     .request(ParamRequest::set("control.val.roll.kp", 7.0)?, Duration::from_secs(2))?
+//!     .request(
+//!         ParamRequest::set("control.val.roll.kp", 7.0).map_err(anyhow::Error::msg)?,
+//!         Duration::from_secs(2),
+//!     )
+//!     .map_err(anyhow::Error::msg)?
 //!     .expect("a run answers");
 //! println!("{}", reply.text());
 //! # Ok::<(), anyhow::Error>(())
@@ -18,7 +22,7 @@
 
 use iceoryx2::prelude::*;
 
-use super::rpc::{Rpc, RpcClient, RpcServer, pack, unpack};
+use super::rpc::{Answer, Rpc, RpcClient, RpcServer, pack, unpack};
 use super::samples::ParamChange;
 use crate::params::PARAM_KEY_LEN;
 
@@ -160,6 +164,16 @@ impl ParamChange {
 
 /// The `param` service: [`ParamRequest`] in, [`ParamReply`] out.
 pub struct Param;
+
+impl Answer for ParamReply {
+    fn accepted(&self) -> bool {
+        self.accepted != 0
+    }
+
+    fn text(&self) -> &str {
+        ParamReply::text(self)
+    }
+}
 
 impl Rpc for Param {
     const NAME: &'static str = "param";

@@ -20,7 +20,16 @@ pub trait Rpc {
     /// What the client sends.
     type Request: Debug + Copy + ZeroCopySend + 'static;
     /// What the server answers.
-    type Reply: Debug + Copy + ZeroCopySend + 'static;
+    type Reply: Answer + Debug + Copy + ZeroCopySend + 'static;
+}
+
+/// What every reply says: whether the request was accepted, and a text (what was done, or
+/// why not).
+pub trait Answer {
+    /// Whether the server accepted (answered or applied) the request.
+    fn accepted(&self) -> bool;
+    /// What it did, or why not.
+    fn text(&self) -> &str;
 }
 
 /// Packs `s` into a fixed buffer of a request, a reply or a sample, cut at a character

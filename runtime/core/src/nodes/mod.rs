@@ -232,7 +232,7 @@ impl EventSink for Vec<(EventLevel, EventCode, String)> {
 /// let tick = Tick { index: 0, seq: 0, deadline_ns: 1_000_000, wake_ns: 1_000_000, skipped: 0,
 ///                   period_ns: 1_000_000, start_ns: 1_000_000 };
 /// let state = StateEstimate { timestamp_ns: 1_000_000, ..StateEstimate::default() };
-/// let out = node.tick(&tick, ControlInput { state: Some(state), feedback: None }, &mut events)?;
+/// let out = node.tick(&tick, ControlInput { state: Some(state), feedback: None, param: None }, &mut events)?;
 /// assert_eq!(out.unwrap().command.armed, 0); // no feedback yet: not armed
 /// # Ok::<(), anyhow::Error>(())
 /// ```
