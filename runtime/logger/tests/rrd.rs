@@ -343,8 +343,15 @@ fn valhil_run_records_every_stream() {
         Some(rrd.clone()),
         "{summary}"
     );
+    // Every plant tick publishes a truth sample, and the logger was ready before the plant
+    // started, so it holds at least that many samples however fast this machine ran the
+    // loops (the summary's tick count comes from the plant's last health sample, which never
+    // runs ahead of what it published). A bound on the count itself would measure the
+    // machine: on a loaded 2-core runner the loops ran at 170 Hz, not 200.
+    let plant_ticks = summary["loops"]["plant"]["ticks"].as_u64().unwrap_or(0);
+    assert!(plant_ticks > 0, "{summary}");
     assert!(
-        summary["logger_samples"].as_u64() > Some(10_000),
+        summary["logger_samples"].as_u64() >= Some(plant_ticks),
         "{summary}"
     );
     assert_eq!(summary["logger_lost_samples"], 0, "{summary}");
@@ -372,9 +379,9 @@ fn valhil_run_records_every_stream() {
     for e in entities {
         assert!(doc["queried"][e].as_u64() > Some(0), "{e}: {doc}");
     }
-    // The 1 kHz plant over about 8 s.
+    // One vehicle pose per truth sample: one per plant tick.
     assert!(
-        doc["queried"]["vehicle/truth/position_m/z"].as_u64() > Some(4000),
+        doc["rows"]["world/vehicle"].as_u64() >= Some(plant_ticks),
         "{doc}"
     );
     // The values are the flight's: it climbed from the ground, and the rotors spun up.
@@ -522,7 +529,9 @@ fn bench_logger_same_run_alternates_the_logger_in_one_run() {
         assert!(p["control_jitter_p99_us"].as_f64().is_some(), "{r}");
     }
     assert_eq!(r["pair_ratios"].as_array().map(Vec::len), Some(1), "{r}");
-    assert!(r["logger_samples"].as_u64() > Some(5_000), "{r}");
+    // How many samples a 3 s phase holds is the machine's speed (4399 on a loaded CI
+    // runner), so only that the logger recorded and lost none.
+    assert!(r["logger_samples"].as_u64() > Some(0), "{r}");
     assert_eq!(r["logger_lost_samples"].as_u64(), Some(0), "{r}");
     std::fs::remove_dir_all(&dir).ok();
 }
