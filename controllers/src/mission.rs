@@ -141,6 +141,10 @@ pub struct Mission {
     phase: Phase,
     start_xy: [f64; 2],
     path_start_s: f64,
+    /// The path reference's time origin (s since the start): `path_start_s` until the path
+    /// speed changes in flight ([`Mission::set_path_speed`]), then re-based so the reference
+    /// goes on from where it was.
+    path_origin_s: f64,
     reached_altitude: bool,
     reached_at_s: Option<f64>,
     in_band_since_s: Option<f64>,
@@ -161,6 +165,7 @@ impl Mission {
             phase: Phase::TakeOff,
             start_xy,
             path_start_s: 0.0,
+            path_origin_s: 0.0,
             reached_altitude: false,
             reached_at_s: None,
             in_band_since_s: None,
@@ -198,6 +203,49 @@ impl Mission {
         self.path_start_s
     }
 
+    /// Changes the speed along the path at `t_s` seconds since the start (a live change:
+    /// `valhil param set mission.path_speed_m_s`). The reference goes on from the point it
+    /// had reached at `t_s`, at the new speed: its position does not jump, only its velocity
+    /// changes. Before the path it only sets the speed the path will be flown at; during the
+    /// hold it keeps the hold's end where it was.
+    ///
+    /// ```
+    /// use valhil_controllers::{mission::{Mission, MissionConfig}, cascade::StateEstimate};
+    /// let cfg = MissionConfig { takeoff_timeout_s: 1.0, ..MissionConfig::default() };
+    /// let mut m = Mission::new(cfg).unwrap();
+    /// let s = StateEstimate::default();
+    /// m.update(1.0, &s); // the take-off timeout starts the path
+    /// let before = m.update(5.0, &s); // 2 m along the first side, at 0.5 m/s
+    /// m.set_path_speed(5.0, 1.0).unwrap();
+    /// let after = m.update(5.0, &s);
+    /// assert!((after.position_m - before.position_m).norm() < 1e-12);
+    /// assert!((after.velocity_m_s.norm() - 1.0).abs() < 1e-12);
+    /// assert!((m.update(6.0, &s).position_m.x - 3.0).abs() < 1e-12); // 1 m in 1 s
+    /// assert!(m.set_path_speed(6.0, 0.0).is_err());
+    /// ```
+    pub fn set_path_speed(&mut self, t_s: f64, speed_m_s: f64) -> Result<(), PathError> {
+        let old_duration_s = self.path.duration_s();
+        let old_speed = self.cfg.path_speed_m_s;
+        let new_cfg = MissionConfig {
+            path_speed_m_s: speed_m_s,
+            ..self.cfg.clone()
+        };
+        let path = new_cfg.path()?;
+        if self.phase != Phase::TakeOff {
+            let flown_m = (t_s - self.path_origin_s).max(0.0) * old_speed;
+            if flown_m < path.length_m() {
+                // Mid-path: the same arc length at `t_s`, at the new speed.
+                self.path_origin_s = t_s - flown_m / speed_m_s;
+            } else {
+                // Holding: the path's end stays where it was on the clock.
+                self.path_origin_s += old_duration_s - path.duration_s();
+            }
+        }
+        self.cfg = new_cfg;
+        self.path = path;
+        Ok(())
+    }
+
     /// The setpoint at `t_s` seconds since the start, given the state. During take-off the
     /// altitude reference climbs at `climb_rate_m_s` from the altitude of the first call.
     pub fn update(&mut self, t_s: f64, s: &StateEstimate) -> Setpoint {
@@ -220,6 +268,7 @@ impl Mission {
             if reached || t_s >= self.cfg.takeoff_timeout_s {
                 self.phase = Phase::Path;
                 self.path_start_s = t_s;
+                self.path_origin_s = t_s;
             }
         }
         let yaw_rad = self.cfg.yaw_rad;
@@ -240,12 +289,12 @@ impl Mission {
                 }
             }
             _ => {
-                let r = self.path.reference(t_s - self.path_start_s);
+                let r = self.path.reference(t_s - self.path_origin_s);
                 if r.done && self.phase == Phase::Path {
                     self.phase = Phase::Hold;
                 }
                 if self.phase == Phase::Hold
-                    && t_s - self.path_start_s >= self.path.duration_s() + self.cfg.hold_s
+                    && t_s - self.path_origin_s >= self.path.duration_s() + self.cfg.hold_s
                 {
                     self.phase = Phase::Done;
                 }
@@ -280,6 +329,53 @@ mod tests {
         assert_eq!(m.phase(), Phase::Hold);
         m.update(12.0 + 50.0, &s);
         assert_eq!(m.phase(), Phase::Done);
+    }
+
+    /// A speed change during the path keeps the reference continuous and its direction,
+    /// and flies the rest at the new speed; one during the hold leaves its end in place.
+    #[test]
+    fn a_path_speed_change_goes_on_from_where_the_reference_was() {
+        let cfg = MissionConfig {
+            takeoff_timeout_s: 1.0,
+            ..MissionConfig::default()
+        };
+        let s = StateEstimate::default();
+        let mut m = Mission::new(cfg.clone()).unwrap();
+        m.update(1.0, &s);
+        assert_eq!(m.phase(), Phase::Path);
+        // 15 s into the path at 0.5 m/s: 7.5 m, halfway up the second side.
+        let before = m.update(16.0, &s);
+        m.set_path_speed(16.0, 2.0).unwrap();
+        let at = m.update(16.0, &s);
+        assert!((at.position_m - before.position_m).norm() < 1e-12);
+        assert!((at.velocity_m_s - before.velocity_m_s * 4.0).norm() < 1e-12);
+        // 12.5 m left at 2 m/s.
+        m.update(16.0 + 6.24, &s);
+        assert_eq!(m.phase(), Phase::Path);
+        m.update(16.0 + 6.26, &s);
+        assert_eq!(m.phase(), Phase::Hold);
+        assert_eq!(m.path_start_s(), 1.0, "the path's start is when it started");
+
+        // The nominal mission ends its hold at 1 + 40 + 10 s; a change while holding keeps it.
+        let mut m = Mission::new(cfg).unwrap();
+        m.update(1.0, &s);
+        m.update(45.0, &s);
+        assert_eq!(m.phase(), Phase::Hold);
+        m.set_path_speed(45.0, 0.1).unwrap();
+        m.update(50.9, &s);
+        assert_eq!(m.phase(), Phase::Hold);
+        m.update(51.0, &s);
+        assert_eq!(m.phase(), Phase::Done);
+        assert_eq!(m.config().path_speed_m_s, 0.1);
+        assert!(matches!(
+            m.set_path_speed(51.0, f64::NAN),
+            Err(PathError::BadSpeed(_))
+        ));
+        assert_eq!(
+            m.config().path_speed_m_s,
+            0.1,
+            "a refused speed changes nothing"
+        );
     }
 
     #[test]

@@ -23,10 +23,11 @@ fn param(prefix: &str, args: &[&str], dir: &Path) -> (Option<i32>, String, Strin
 }
 
 /// A hovering run: `list` and `get` answer, a roll gain set mid-flight is applied by the
-/// control node (its event names the old and the new value), refused keys and values say why
-/// with exit status 1; a control node killed afterwards and restarted starts with the new gain
-/// (from the run folder's `params.toml`); the first incarnation's journal holds the change at
-/// one tick and both journals replay to zero differences.
+/// control node and the watchdog's timeout by the actuators node (each event names the old and
+/// the new value), refused keys and values say why with exit status 1; a control node and an
+/// actuators node killed afterwards and restarted start with both changes (from the run
+/// folder's `params.toml`); the first control incarnation's journal holds the changes, each at
+/// one tick, and both journals replay to zero differences.
 #[test]
 fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
     let _one = serial();
@@ -51,7 +52,7 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
     });
     let (code, out, err) = param(&prefix, &["list"], &dir);
     assert_eq!(code, Some(0), "{err}");
-    assert_eq!(out.lines().count(), 16, "{out}");
+    assert_eq!(out.lines().count(), 18, "{out}");
     let roll = out
         .lines()
         .find(|l| l.starts_with("control.val.roll.kp "))
@@ -65,6 +66,16 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
         "{out}"
     );
     assert!(!out.contains("control.standard."), "{out}");
+    for (key, node) in [
+        ("mission.path_speed_m_s", "(control)"),
+        ("run.watchdog_timeout_s", "(actuators)"),
+    ] {
+        assert!(
+            out.lines()
+                .any(|l| l.starts_with(&format!("{key} ")) && l.ends_with(node)),
+            "{key}: {out}"
+        );
+    }
     wait_for("the vehicle to arm", || run.log_has("] Info: armed"));
 
     let (code, out, err) = param(&prefix, &["set", "control.val.roll.kp", "9"], &dir);
@@ -75,6 +86,16 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
     });
     let (code, out, _) = param(&prefix, &["get", "control.val.roll.kp"], &dir);
     assert_eq!((code, out.trim()), (Some(0), "control.val.roll.kp = 9"));
+    let (code, out, err) = param(&prefix, &["set", "run.watchdog_timeout_s", "0.2"], &dir);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(
+        out.starts_with("run.watchdog_timeout_s: 0.05 -> 0.2 at ")
+            && out.contains("the actuators node applies it"),
+        "{out}"
+    );
+    wait_for("the actuators node to apply the change", || {
+        run.log_has("[actuators] Info: param run.watchdog_timeout_s: 0.05 -> 0.2 at tick ")
+    });
     for (args, why) in [
         (
             &["set", "control.standard.roll.kp", "1"][..],
@@ -101,26 +122,26 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
     assert_eq!(code, Some(2), "{err}");
     assert!(err.contains("no reply"), "{err}");
 
-    // A control node killed now is restarted with the tuned gain.
-    let inject = valhil(
-        &[
-            "inject",
-            "--prefix",
-            prefix.as_str(),
-            "node_kill",
-            "control",
-        ],
-        &dir,
-    );
-    assert!(
-        inject.status.success(),
-        "{}",
-        String::from_utf8_lossy(&inject.stderr)
-    );
-    wait_for(
-        "the restarted control node to apply the run's change",
-        || run.log_has("[control] Info: 1 live parameter changes of this run applied from "),
-    );
+    // A control node and an actuators node killed now are restarted with both changes.
+    for node in ["control", "actuators"] {
+        let inject = valhil(
+            &["inject", "--prefix", prefix.as_str(), "node_kill", node],
+            &dir,
+        );
+        assert!(
+            inject.status.success(),
+            "{}",
+            String::from_utf8_lossy(&inject.stderr)
+        );
+        wait_for(
+            &format!("the restarted {node} node to apply the run's changes"),
+            || {
+                run.log_has(&format!(
+                    "[{node}] Info: 2 live parameter changes of this run applied from "
+                ))
+            },
+        );
+    }
     let f = run.finish();
     let s = f.summary();
     let journals: Vec<PathBuf> = s["journals"]
@@ -137,7 +158,13 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
         .iter()
         .filter_map(|r| r.input.param.map(|p| (p.key().to_string(), p.value)))
         .collect();
-    assert_eq!(changes, vec![("control.val.roll.kp".to_string(), 9.0)]);
+    assert_eq!(
+        changes,
+        vec![
+            ("control.val.roll.kp".to_string(), 9.0),
+            ("run.watchdog_timeout_s".to_string(), 0.2)
+        ]
+    );
     let second = Journal::open(&journals[1]).unwrap();
     assert_eq!(journal_config(&second).unwrap().control.val.roll.kp, 9.0);
     for (j, flag) in journals.iter().zip([Some("--allow-incomplete"), None]) {

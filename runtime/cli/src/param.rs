@@ -29,7 +29,7 @@ enum ParamCommand {
         /// The dotted config key (`control.val.roll.kp`).
         key: String,
     },
-    /// Change one parameter; the control node applies it at its next tick, bumplessly.
+    /// Change one parameter; the node it belongs to applies it at its next tick (gains bumplessly).
     Set {
         /// Service prefix of the run.
         #[arg(long)]

@@ -6,6 +6,8 @@
 //! | `control.position.{kp,ki,kd}` | | control |
 //! | `control.<airframe>.{roll,pitch,yaw}.{kp,ki,kd}` (the run's airframe only) | | control |
 //! | `control.max_tilt_rad` | rad | control |
+//! | `mission.path_speed_m_s` | m/s | control (the reference goes on from where it was: [`valhil_controllers::mission::Mission::set_path_speed`]) |
+//! | `run.watchdog_timeout_s` | s | actuators (from its next tick) |
 //!
 //! Each key has the type (a number), the unit and the range the config loader checks
 //! ([`crate::config::bounds::range_of`]), and a value is checked as a whole config would be:
@@ -17,12 +19,16 @@
 //! How a change travels: `valhil param set` asks the run's supervisor (the `param`
 //! request-response service, [`crate::ipc::param`]); the supervisor checks it with [`set`],
 //! records it in the run folder (`params.toml`, for a control node restarted later) and
-//! forwards it on the `params` stream; the control node applies it at its next tick boundary,
-//! bumplessly ([`valhil_controllers::cascade::FlightController::retune`]), reports an event
-//! with the old and the new value, and journals it with the tick's inputs (so `valhil replay`
-//! re-applies it at the same tick).
+//! forwards it on the `params` stream; the node the key belongs to ([`node_of`]) applies it at
+//! its next tick boundary and reports an event with the old and the new value (the others
+//! ignore it). The control node applies gains bumplessly
+//! ([`valhil_controllers::cascade::FlightController::retune`]) and journals every change with
+//! the tick's inputs (so `valhil replay` re-applies it at the same tick); the actuators' node
+//! is not journaled yet. A node started into the run later (a restart) applies the run's
+//! changes from `params.toml` before its first tick ([`crate::nodes::NodeContext::live_params`]).
 //!
-//! Not live yet: the mission (speed, waypoints), the actuators' watchdog and the fault knobs.
+//! Not live: the waypoints, the rates, the airframe and everything else a node sizes itself
+//! by. The fault knobs are the faults' own (`valhil inject` sets and clears them in flight).
 //!
 //! ```
 //! use valhil_core::config::Config;
@@ -127,16 +133,38 @@ pub fn live_keys(cfg: &Config) -> Vec<LiveKey> {
         keys.extend(GAINS.iter().map(|g| format!("control.{af}.{l}.{g}")));
     }
     keys.push("control.max_tilt_rad".into());
+    keys.push("mission.path_speed_m_s".into());
+    keys.push("run.watchdog_timeout_s".into());
     keys.into_iter()
         .filter_map(|key| {
             let range = range_of(&key)?;
-            Some(LiveKey {
-                key,
-                range,
-                node: NodeName::Control,
-            })
+            let node = node_for(&key);
+            Some(LiveKey { key, range, node })
         })
         .collect()
+}
+
+/// The node that applies a live key (by its section).
+fn node_for(key: &str) -> NodeName {
+    if key.starts_with("run.") {
+        NodeName::Actuators
+    } else {
+        NodeName::Control
+    }
+}
+
+/// The node that applies the live key `key` of a run of `cfg`, or why it is not live.
+///
+/// ```
+/// use valhil_core::{config::Config, nodes::NodeName, params};
+/// let cfg = Config::default();
+/// assert_eq!(params::node_of(&cfg, "run.watchdog_timeout_s"), Ok(NodeName::Actuators));
+/// assert_eq!(params::node_of(&cfg, "mission.path_speed_m_s"), Ok(NodeName::Control));
+/// assert!(params::node_of(&cfg, "run.bus").is_err());
+/// ```
+pub fn node_of(cfg: &Config, key: &str) -> Result<NodeName, ParamError> {
+    check_live(cfg, key)?;
+    Ok(node_for(key))
 }
 
 fn gain<'a>(pid: &'a mut PidConfig, g: &str) -> Option<&'a mut f64> {
@@ -148,8 +176,18 @@ fn gain<'a>(pid: &'a mut PidConfig, g: &str) -> Option<&'a mut f64> {
     }
 }
 
+/// The value behind a live key of a config.
+fn slot<'a>(cfg: &'a mut Config, key: &str) -> Option<&'a mut f64> {
+    let af = airframe_key(cfg);
+    match key {
+        "mission.path_speed_m_s" => Some(&mut cfg.mission.path_speed_m_s),
+        "run.watchdog_timeout_s" => Some(&mut cfg.run.watchdog_timeout_s),
+        _ => control_slot(&mut cfg.control, af, key.strip_prefix("control.")?),
+    }
+}
+
 /// The value behind a live key in a controller config (`control.` stripped).
-fn slot<'a>(c: &'a mut ControlConfig, af: &str, key: &str) -> Option<&'a mut f64> {
+fn control_slot<'a>(c: &'a mut ControlConfig, af: &str, key: &str) -> Option<&'a mut f64> {
     let seg: Vec<&str> = key.split('.').collect();
     match seg.as_slice() {
         ["max_tilt_rad"] => Some(&mut c.max_tilt_rad),
@@ -197,7 +235,7 @@ fn check_live(cfg: &Config, key: &str) -> Result<(), ParamError> {
     if is_config_key {
         return Err(ParamError::NotLive {
             key: key.into(),
-            why: "only the controller's gains and control.max_tilt_rad change live (valhil param list); restart the run with the new value in its config".into(),
+            why: "only the controller's gains, control.max_tilt_rad, mission.path_speed_m_s and run.watchdog_timeout_s change live (valhil param list); restart the run with the new value in its config".into(),
         });
     }
     Err(ParamError::Unknown { key: key.into() })
@@ -206,10 +244,8 @@ fn check_live(cfg: &Config, key: &str) -> Result<(), ParamError> {
 /// The value of the live key `key` in `cfg`.
 pub fn get(cfg: &Config, key: &str) -> Result<f64, ParamError> {
     check_live(cfg, key)?;
-    let mut c = cfg.control;
-    let af = airframe_key(cfg);
-    let rest = key.strip_prefix("control.").unwrap_or(key);
-    slot(&mut c, af, rest)
+    let mut c = cfg.clone();
+    slot(&mut c, key)
         .map(|v| *v)
         .ok_or_else(|| ParamError::Unknown { key: key.into() })
 }
@@ -228,10 +264,7 @@ pub fn set(cfg: &Config, key: &str, value: f64) -> Result<Config, ParamError> {
         });
     }
     let mut new = cfg.clone();
-    let af = airframe_key(cfg);
-    let rest = key.strip_prefix("control.").unwrap_or(key);
-    let v =
-        slot(&mut new.control, af, rest).ok_or_else(|| ParamError::Unknown { key: key.into() })?;
+    let v = slot(&mut new, key).ok_or_else(|| ParamError::Unknown { key: key.into() })?;
     *v = value;
     new.validate().map_err(|why| ParamError::Invalid {
         key: key.into(),
@@ -301,7 +334,7 @@ mod tests {
     fn each_live_key_sets_and_reads_back_only_itself() {
         for cfg in [Config::default(), standard()] {
             let keys = live_keys(&cfg);
-            assert_eq!(keys.len(), 16);
+            assert_eq!(keys.len(), 18);
             let af = airframe_key(&cfg);
             assert!(keys.iter().any(|k| k.key == format!("control.{af}.yaw.kd")));
             for k in &keys {

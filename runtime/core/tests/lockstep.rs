@@ -226,6 +226,7 @@ fn fly(cfg: &Config, max_s: f64) -> Flight {
                         operator: Vec::<OperatorCommand>::new(),
                         command: command.last(),
                         state: state_for_actuators.latest(),
+                        param: None,
                     };
                     let out = actuators.tick(&tick, input, &mut f.events).unwrap();
                     if out.armed != 0 && f.armed_at_s.is_none() {

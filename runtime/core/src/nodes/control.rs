@@ -208,10 +208,23 @@ impl ControlNode {
     /// an `Error` event and changes nothing.
     fn apply_param(&mut self, tick: &Tick, p: &ParamChange, events: &mut dyn EventSink) {
         let key = p.key();
+        // Another node's key (the actuators' watchdog): not this node's to apply or refuse.
+        if crate::params::node_of(&self.cfg, key).is_ok_and(|n| n != NodeName::Control) {
+            return;
+        }
         let old = crate::params::get(&self.cfg, key).map_err(|e| e.to_string());
+        let t_s = self
+            .mission_start_ns
+            .map_or(0.0, |t0| tick.wake_ns.saturating_sub(t0) as f64 * 1e-9);
         let applied = crate::params::set(&self.cfg, key, p.value)
             .map_err(|e| e.to_string())
             .and_then(|new| {
+                if new.mission.path_speed_m_s != self.cfg.mission.path_speed_m_s {
+                    self.mission
+                        .set_path_speed(t_s, new.mission.path_speed_m_s)
+                        .map_err(|e| e.to_string())?;
+                    return Ok((new, vec!["path"]));
+                }
                 let loops = self.fc.retune(&new.control).map_err(|e| e.to_string())?;
                 Ok((new, loops))
             });
@@ -356,29 +369,7 @@ pub fn journal_path(run_dir: Option<&std::path::Path>, incarnation: u64) -> std:
 /// [`crate::nodes::run`]).
 pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
     let (incarnation, token) = crate::supervision::control_identity_from_env()?;
-    // Subscribed before the run's changes are read: the supervisor records a change before it
-    // forwards it, so each one is in the file, on the stream, or both (applied twice, to the
-    // same value: the second changes nothing).
-    let params = ctx.services.subscriber::<ParamChange>(Stream::Params)?;
-    let cfg = match std::env::var_os(crate::params::RUN_PARAMS_ENV) {
-        Some(path) => {
-            let path = std::path::PathBuf::from(path);
-            let (cfg, n) =
-                crate::params::apply_changes(&ctx.cfg, &path).map_err(anyhow::Error::msg)?;
-            if n > 0 {
-                ctx.event(
-                    EventLevel::Info,
-                    EventCode::Param,
-                    &format!(
-                        "{n} live parameter changes of this run applied from {}",
-                        path.display()
-                    ),
-                );
-            }
-            cfg
-        }
-        None => ctx.cfg.clone(),
-    };
+    let (params, cfg) = ctx.live_params()?;
     let node = ControlNode::new(&cfg, ControlIdentity { incarnation, token })?;
     let journal = if ctx.cfg.run.journal {
         let dir = std::env::var_os(crate::journal::RUN_DIR_ENV).map(std::path::PathBuf::from);
@@ -546,5 +537,60 @@ mod tests {
             .tick(&tick_at(t2), ControlInput::default(), &mut events)
             .unwrap();
         assert_eq!(out, None);
+    }
+
+    /// A live `mission.path_speed_m_s` changes the reference's speed along the path from its
+    /// tick on, without a jump in the setpoint; the change is an event. The actuators' key
+    /// is not the control node's: no event, nothing changes.
+    #[test]
+    fn a_live_path_speed_goes_on_from_where_the_reference_was() {
+        let mut cfg = config();
+        // The take-off timeout starts the path 0.1 s after arming.
+        cfg.mission.takeoff_timeout_s = 0.1;
+        let mut node = ControlNode::new(&cfg, ControlIdentity::default()).unwrap();
+        let mut events = Vec::new();
+        let t0 = 1_000_000_000;
+        let ms = 1_000_000;
+        let mut step = |i: u64, param: Option<ParamChange>, events: &mut Vec<_>| {
+            let now = t0 + i * ms;
+            let input = ControlInput {
+                state: Some(StateEstimate {
+                    timestamp_ns: now,
+                    ..StateEstimate::default()
+                }),
+                feedback: Some(ActuatorFeedback {
+                    armed: 1,
+                    ..ActuatorFeedback::default()
+                }),
+                param,
+            };
+            node.tick(&tick_at(now), input, events).unwrap().unwrap()
+        };
+        for i in 0..1100 {
+            step(i, None, &mut events);
+        }
+        // 1 s along the first side (x) at 0.5 m/s.
+        let before = step(1100, None, &mut events).setpoint;
+        assert!((before.velocity_m_s[0] - 0.5).abs() < 1e-9, "{before:?}");
+        let watchdog = ParamChange::new("run.watchdog_timeout_s", 0.2).unwrap();
+        step(1101, Some(watchdog), &mut events);
+        assert!(events.iter().all(|(_, c, _)| *c != EventCode::Param));
+        let speed = ParamChange::new("mission.path_speed_m_s", 2.0).unwrap();
+        let at = step(1102, Some(speed), &mut events).setpoint;
+        assert!((at.velocity_m_s[0] - 2.0).abs() < 1e-9, "{at:?}");
+        // Where the old speed had taken it by the change's tick (two ticks on at 0.5 m/s):
+        // no jump; from there on at 2 m/s.
+        let dx = at.position_m[0] - before.position_m[0];
+        assert!((dx - 1e-3).abs() < 1e-9, "{dx}");
+        let later = step(1202, None, &mut events).setpoint;
+        assert!((later.position_m[0] - at.position_m[0] - 0.2).abs() < 1e-9);
+        assert_eq!(node.config().mission.path_speed_m_s, 2.0);
+        let texts: Vec<&str> = events.iter().map(|(_, _, t)| t.as_str()).collect();
+        assert!(
+            texts
+                .iter()
+                .any(|t| t.starts_with("param mission.path_speed_m_s: 0.5 -> 2 at tick")),
+            "{texts:?}"
+        );
     }
 }

@@ -365,6 +365,40 @@ impl NodeContext {
             .with_context(|| format!("opening CAN bus `{spec}` (config key run.bus)"))
     }
 
+    /// The `params` stream subscribed, and the run's config with the live parameter changes
+    /// the run made so far applied (`params.toml`, [`crate::params::RUN_PARAMS_ENV`]; the
+    /// config as it is when the variable is unset), so a node restarted into a run does not
+    /// undo its tuning. Subscribed before the file is read: the supervisor records a change
+    /// before it forwards it, so each one is in the file, on the stream, or both (applied
+    /// twice, to the same value: the second changes nothing).
+    pub fn live_params(
+        &mut self,
+    ) -> Result<(
+        crate::ipc::services::SampleSubscriber<samples::ParamChange>,
+        Config,
+    )> {
+        let params = self
+            .services
+            .subscriber::<samples::ParamChange>(Stream::Params)?;
+        let Some(path) = std::env::var_os(crate::params::RUN_PARAMS_ENV) else {
+            return Ok((params, self.cfg.clone()));
+        };
+        let path = std::path::PathBuf::from(path);
+        let (cfg, n) =
+            crate::params::apply_changes(&self.cfg, &path).map_err(anyhow::Error::msg)?;
+        if n > 0 {
+            self.event(
+                EventLevel::Info,
+                EventCode::Param,
+                &format!(
+                    "{n} live parameter changes of this run applied from {}",
+                    path.display()
+                ),
+            );
+        }
+        Ok((params, cfg))
+    }
+
     /// A publisher of this node's loop health.
     fn health_publisher(&self) -> Result<HealthPublisher> {
         let node = self.name.id();

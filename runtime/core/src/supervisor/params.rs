@@ -126,14 +126,15 @@ fn handle(
             }
             if publisher.publish_stamped(change).is_err() {
                 let _ = params::write_changes(file, changes);
-                return ParamReply::new(false, "could not reach the control node (params stream)");
+                return ParamReply::new(false, "could not reach the nodes (params stream)");
             }
             *changes = with;
             *cfg = new;
+            let node = params::node_of(cfg, key).map_or("its", |n| n.name());
             ParamReply::new(
                 true,
                 &format!(
-                    "{key}: {old} -> {} at {now_run_s:.3} s of run time (the control node applies it at its next tick)",
+                    "{key}: {old} -> {} at {now_run_s:.3} s of run time (the {node} node applies it at its next tick)",
                     req.value
                 ),
             )

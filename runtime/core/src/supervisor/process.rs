@@ -127,7 +127,8 @@ impl Spawner {
                 );
             }
             NodeName::Actuators => {
-                cmd.env(sv::COMMAND_SECRET_ENV, self.secret.to_string());
+                cmd.env(sv::COMMAND_SECRET_ENV, self.secret.to_string())
+                    .env(crate::params::RUN_PARAMS_ENV, &self.params_file);
             }
             NodeName::Control => {
                 let n = self.control_incarnations + 1;

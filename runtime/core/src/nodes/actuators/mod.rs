@@ -14,7 +14,7 @@ use crate::config::Config;
 use crate::config::Schedule;
 use crate::ipc::samples::{
     ActuatorCommand, ActuatorFeedback, EventCode, EventLevel, FailsafeBit, OperatorCode,
-    OperatorCommand, StateEstimate,
+    OperatorCommand, ParamChange, StateEstimate,
 };
 use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream, StreamWaiter};
 use crate::nodes::{
@@ -57,10 +57,15 @@ pub struct ActuatorsInput {
     pub command: Option<ActuatorCommand>,
     /// The newest state estimate that arrived since the last tick (for the pre-arm check).
     pub state: Option<StateEstimate>,
+    /// From `params`: the oldest live parameter change not read yet (one per tick); the node
+    /// applies its own keys (`run.watchdog_timeout_s`) and ignores the control node's.
+    pub param: Option<ParamChange>,
 }
 
 /// Arming, watchdog and failsafe between the commands and the devices.
 pub struct ActuatorsNode<B: CanBus, T: TicLink> {
+    /// The run's config with the live changes applied so far.
+    cfg: Config,
     esc: EscDriver<B>,
     tics: T,
     guard: CommandGuard,
@@ -90,6 +95,39 @@ impl<B: CanBus, T: TicLink> ActuatorsNode<B, T> {
     pub fn esc(&self) -> &EscDriver<B> {
         &self.esc
     }
+
+    /// The config the node runs with: the run's, with the live changes it applied.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// Applies a live parameter change of this node (the watchdog) at `tick`, with an event
+    /// naming the old and the new value; the control node's keys are not this node's to
+    /// apply or refuse.
+    fn apply_param(&mut self, tick: &Tick, p: &ParamChange, events: &mut dyn EventSink) {
+        let key = p.key();
+        if crate::params::node_of(&self.cfg, key).is_ok_and(|n| n != NodeName::Actuators) {
+            return;
+        }
+        let old = crate::params::get(&self.cfg, key);
+        match (old, crate::params::set(&self.cfg, key, p.value)) {
+            (Ok(old), Ok(new)) => {
+                self.safety
+                    .set_watchdog_ns((new.run.watchdog_timeout_s * 1e9) as u64);
+                self.cfg = new;
+                events.event(
+                    EventLevel::Info,
+                    EventCode::Param,
+                    &format!("param {key}: {old} -> {} at tick {}", p.value, tick.index),
+                );
+            }
+            (Err(e), _) | (_, Err(e)) => events.event(
+                EventLevel::Error,
+                EventCode::Param,
+                &format!("param {key} = {} refused: {e}", p.value),
+            ),
+        }
+    }
 }
 
 impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
@@ -102,6 +140,7 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
         let neutral_m = cfg.plant.arms.nominal_m();
         let watchdog_ns = (cfg.run.watchdog_timeout_s * 1e9) as u64;
         Ok(Self {
+            cfg: cfg.clone(),
             esc: EscDriver::new(devices.bus, cfg.run.esc.clone())?,
             tics: devices.tics,
             guard: devices.guard,
@@ -133,6 +172,9 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
         events: &mut dyn EventSink,
     ) -> Result<ActuatorFeedback> {
         let now = tick.wake_ns;
+        if let Some(p) = &input.param {
+            self.apply_param(tick, p, events);
+        }
         if let Some(msg) = self.tics.take_report() {
             events.event(
                 EventLevel::Info,
@@ -334,6 +376,7 @@ pub struct ActuatorsPorts {
     command: SampleSubscriber<ActuatorCommand>,
     operator: SampleSubscriber<OperatorCommand>,
     state: SampleSubscriber<StateEstimate>,
+    params: SampleSubscriber<ParamChange>,
     feedback: SamplePublisher<ActuatorFeedback>,
     waiter: Option<StreamWaiter>,
     pending: Option<ActuatorCommand>,
@@ -350,6 +393,7 @@ impl<B: CanBus, T: TicLink> Ports<ActuatorsNode<B, T>> for ActuatorsPorts {
             operator,
             command: command.or(self.command.last().copied()),
             state: self.state.latest().ok().flatten(),
+            param: self.params.oldest().ok().flatten(),
         }
     }
 
@@ -382,12 +426,14 @@ pub fn open(
     ctx: &mut NodeContext,
     tic_port: Option<String>,
 ) -> Result<(ProcessActuators, ActuatorsPorts)> {
-    let cfg = &ctx.cfg;
+    let (params, cfg) = ctx.live_params()?;
+    let cfg = &cfg;
     let bus = ctx.bus()?;
     let s = &ctx.services;
     let ports = ActuatorsPorts {
         command: s.newest_subscriber::<ActuatorCommand>(Stream::Command)?,
         operator: s.subscriber::<OperatorCommand>(Stream::Operator)?,
+        params,
         feedback: s.publisher::<ActuatorFeedback>(Stream::Feedback)?,
         state: s.newest_subscriber::<StateEstimate>(Stream::State)?,
         waiter: match schedule_of(cfg, NodeName::Actuators) {
@@ -576,6 +622,7 @@ mod tests {
             operator: vec![request(OperatorCode::Arm, b.now())],
             command: None,
             state: Some(state),
+            param: None,
         });
         assert_eq!(fb.armed, 0);
         assert_eq!(b.events_with(EventCode::ArmRefused), 1);
@@ -603,6 +650,7 @@ mod tests {
             operator: vec![request(OperatorCode::Arm, b.now())],
             command: Some(old),
             state: Some(state),
+            param: None,
         });
         assert_eq!(b.node.safety().state(), SafetyState::Armed);
         assert_eq!(b.events_with(EventCode::Armed), 1);
@@ -649,6 +697,52 @@ mod tests {
         assert_eq!(fb.failsafe_reason, FailsafeBit::CommandStale.code());
         assert_eq!(b.events_with(EventCode::Failsafe), 1);
         assert_eq!(b.escs.commanded_rad_s(b.now()), [0.0; 4]);
+    }
+
+    /// A live `run.watchdog_timeout_s` acts from its tick: at 0.2 s the silence that tripped
+    /// the 50 ms watchdog above does not, and 0.2 s of it does; the change is an event with
+    /// both values. A value out of range is refused with an event and changes nothing, and
+    /// the control node's keys are left to it (no event).
+    #[test]
+    fn a_live_watchdog_timeout_acts_from_its_tick() {
+        let param = |key: &str, value: f64| ActuatorsInput {
+            param: Some(ParamChange::new(key, value).unwrap()),
+            ..ActuatorsInput::default()
+        };
+        let mut b = Bench::armed();
+        assert_eq!(b.node.safety().watchdog_ns(), 50_000_000);
+        b.tick(param("control.val.roll.kp", 7.0));
+        b.tick(param("run.watchdog_timeout_s", 20.0));
+        assert_eq!(b.events_with(EventCode::Param), 1, "{:?}", b.events);
+        assert!(
+            b.events
+                .iter()
+                .any(|e| e.2.contains("run.watchdog_timeout_s = 20 refused")
+                    && e.2.contains("outside [0.001, 10] s")),
+            "{:?}",
+            b.events
+        );
+        b.tick(param("run.watchdog_timeout_s", 0.2));
+        assert_eq!(b.node.safety().watchdog_ns(), 200_000_000);
+        assert_eq!(b.node.config().run.watchdog_timeout_s, 0.2);
+        assert!(
+            b.events.iter().any(|e| e
+                .2
+                .starts_with("param run.watchdog_timeout_s: 0.05 -> 0.2 at tick")),
+            "{:?}",
+            b.events
+        );
+        // No command since arming: 25 ticks (62.5 ms) tripped the 50 ms watchdog.
+        let mut fb = ActuatorFeedback::default();
+        for _ in 0..25 {
+            fb = b.tick(ActuatorsInput::default());
+        }
+        assert_eq!(fb.failsafe, 0, "{:?}", b.events);
+        for _ in 0..60 {
+            fb = b.tick(ActuatorsInput::default());
+        }
+        assert_eq!(fb.failsafe, 1);
+        assert_eq!(fb.failsafe_reason, FailsafeBit::CommandStale.code());
     }
 
     /// The end of the end-to-end path: each feedback names the ESC command frame its tick

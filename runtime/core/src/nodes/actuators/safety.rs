@@ -332,6 +332,18 @@ impl Safety {
         self
     }
 
+    /// The command watchdog's timeout (ns).
+    pub fn watchdog_ns(&self) -> u64 {
+        self.watchdog_ns
+    }
+
+    /// Sets the command watchdog's timeout (a live change, `run.watchdog_timeout_s`): it acts
+    /// from the next [`Self::output`], measured from the last command as before, so a shorter
+    /// timeout than the time since that command trips at once.
+    pub fn set_watchdog_ns(&mut self, watchdog_ns: u64) {
+        self.watchdog_ns = watchdog_ns;
+    }
+
     /// Whether a command stamped `stamped_ns` (its producer's monotonic time) may pass: only
     /// while armed, and only when stamped at or after the arming instant. An older command,
     /// the last one a dead controller left in the service, never reaches the ESCs.
