@@ -7,8 +7,15 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
+use valhil_core::monitor::{Monitor, RunView};
 use valhil_tests::run::{Run, node_pids, scratch, serial, unique, wait_for, write_config};
 use valhil_tests::valhil_bin;
+
+/// The tmux target of session `name`'s current window: `=` for the exact session name (a bare
+/// `top` may resolve to a window of that name in another session).
+fn target(name: &str) -> String {
+    format!("={name}:")
+}
 
 /// A tmux server of the test's own (`tmux -L <socket>`), killed on drop.
 struct Tmux {
@@ -36,6 +43,11 @@ impl Tmux {
 
     /// Starts `command` in a detached 80x24 session `top`; the pane stays after it exits.
     fn start(&self, command: &str, dir: &Path) {
+        self.start_session("top", command, dir);
+    }
+
+    /// Starts `command` in a detached 80x24 session `name`; the pane stays after it exits.
+    fn start_session(&self, name: &str, command: &str, dir: &Path) {
         let o = self.cmd(&[
             "new-session",
             "-d",
@@ -44,22 +56,32 @@ impl Tmux {
             "-y",
             "24",
             "-s",
-            "top",
+            name,
             "-c",
             &dir.display().to_string(),
             command,
         ]);
         assert!(o.status.success(), "tmux new-session: {o:?}");
-        let o = self.cmd(&["set-option", "-t", "top", "remain-on-exit", "on"]);
+        let o = self.cmd(&["set-option", "-t", &target(name), "remain-on-exit", "on"]);
         assert!(o.status.success(), "tmux set-option: {o:?}");
     }
 
     fn screen(&self) -> String {
-        String::from_utf8_lossy(&self.cmd(&["capture-pane", "-p", "-t", "top"]).stdout).into_owned()
+        self.screen_of("top")
+    }
+
+    fn screen_of(&self, name: &str) -> String {
+        String::from_utf8_lossy(
+            &self
+                .cmd(&["capture-pane", "-p", "-t", &target(name)])
+                .stdout,
+        )
+        .into_owned()
     }
 
     fn keys(&self, keys: &[&str]) {
-        let mut args = vec!["send-keys", "-t", "top"];
+        let top = target("top");
+        let mut args = vec!["send-keys", "-t", top.as_str()];
         args.extend_from_slice(keys);
         let o = self.cmd(&args);
         assert!(o.status.success(), "tmux send-keys: {o:?}");
@@ -67,22 +89,17 @@ impl Tmux {
 
     /// Waits until the screen satisfies `f`; the panic shows the last screen.
     fn wait_screen(&self, what: &str, f: impl Fn(&str) -> bool) -> String {
-        let mut last = String::new();
-        let found = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            wait_for(what, || {
-                last = self.screen();
-                f(&last)
-            })
-        }));
-        if found.is_err() {
-            panic!("timed out waiting for {what}; the screen:\n{last}");
-        }
-        last
+        self.wait_screen_of("top", what, f)
     }
 
     /// The pid of the program in the pane.
     fn pane_pid(&self) -> i32 {
-        let o = self.cmd(&["list-panes", "-t", "top", "-F", "#{pane_pid}"]);
+        self.session_pid("top")
+    }
+
+    /// The pid of the program in session `name`'s pane.
+    fn session_pid(&self, name: &str) -> i32 {
+        let o = self.cmd(&["list-panes", "-t", &target(name), "-F", "#{pane_pid}"]);
         String::from_utf8_lossy(&o.stdout)
             .trim()
             .parse()
@@ -91,8 +108,28 @@ impl Tmux {
 
     /// Whether the pane's program has exited (`remain-on-exit` keeps the pane).
     fn pane_dead(&self) -> bool {
-        let o = self.cmd(&["list-panes", "-t", "top", "-F", "#{pane_dead}"]);
+        self.session_dead("top")
+    }
+
+    /// Whether session `name`'s program has exited.
+    fn session_dead(&self, name: &str) -> bool {
+        let o = self.cmd(&["list-panes", "-t", &target(name), "-F", "#{pane_dead}"]);
         String::from_utf8_lossy(&o.stdout).trim() == "1"
+    }
+
+    /// Waits until session `name`'s screen satisfies `f`; the panic shows the last screen.
+    fn wait_screen_of(&self, name: &str, what: &str, f: impl Fn(&str) -> bool) -> String {
+        let mut last = String::new();
+        let found = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            wait_for(what, || {
+                last = self.screen_of(name);
+                f(&last)
+            })
+        }));
+        if found.is_err() {
+            panic!("timed out waiting for {what}; the screen:\n{last}");
+        }
+        last
     }
 }
 
@@ -100,6 +137,33 @@ impl Drop for Tmux {
     fn drop(&mut self) {
         let _ = self.cmd(&["kill-server"]);
     }
+}
+
+/// Whether the header (the first line) does not say ARMED.
+fn s_is_not_armed(screen: &str) -> bool {
+    screen.lines().next().is_some_and(|l| !l.contains("ARMED"))
+}
+
+/// The run's iceoryx2 files (`valhil_<prefix>_…`) in /dev/shm and under /tmp/iceoryx2.
+fn run_files(prefix: &str) -> Vec<std::path::PathBuf> {
+    fn walk(dir: &Path, start: &str, out: &mut Vec<std::path::PathBuf>) {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, start, out);
+            } else if e.file_name().to_string_lossy().starts_with(start) {
+                out.push(p);
+            }
+        }
+    }
+    let start = valhil_core::ipc::services::file_prefix(prefix);
+    let mut out = Vec::new();
+    walk(Path::new("/dev/shm"), &start, &mut out);
+    walk(Path::new("/tmp/iceoryx2"), &start, &mut out);
+    out
 }
 
 /// The line of the screen that starts with `start`.
@@ -198,6 +262,37 @@ fn top_in_tmux_shows_a_live_run_arms_it_and_sees_it_end() {
         s.contains("armed"),
         "the reply or the Armed event on the screen:\n{s}"
     );
+
+    // A viewer that attaches now still gets the run's earlier events (each node's events
+    // history), though no node sends another one while the vehicle hovers.
+    {
+        let mut late = Monitor::attach(&prefix).expect("attaching a late monitor");
+        let mut view = RunView::new(&prefix);
+        wait_for("a late viewer to get the earlier Armed event", || {
+            late.poll(&mut view).expect("polling");
+            view.events.iter().any(|e| e.text == "armed")
+        });
+        let stamps: Vec<u64> = view.events.iter().map(|e| e.timestamp_ns).collect();
+        assert!(
+            stamps.windows(2).all(|w| w[0] >= w[1]),
+            "newest first: {stamps:?}"
+        );
+    }
+
+    // A second top, hung up on as a dropped ssh session would (SIGHUP), quits as on `q`:
+    // after the run it leaves none of the run's iceoryx2 files (checked below).
+    tmux.start_session(
+        "hup",
+        &format!("{} top --prefix {prefix}", valhil_bin().display()),
+        &dir,
+    );
+    let hup_pid = tmux.session_pid("hup");
+    tmux.wait_screen_of("hup", "the second top's screen", |s| s.contains("ARMED"));
+    // SAFETY: kill(2) with a pid and a signal number has no memory effects.
+    assert_eq!(unsafe { libc::kill(hup_pid, libc::SIGHUP) }, 0);
+    wait_for("the second top to quit on SIGHUP", || {
+        tmux.session_dead("hup")
+    });
     let busy_s = cpu_s(pid);
     let wall_s = t0.elapsed().as_secs_f64();
 
@@ -205,9 +300,16 @@ fn top_in_tmux_shows_a_live_run_arms_it_and_sees_it_end() {
     tmux.wait_screen("RUN ENDED", |s| s.contains("RUN ENDED"));
     let done = run.wait();
     assert_eq!(done.code, Some(0), "{}", done.stderr);
+    assert!(
+        s_is_not_armed(&tmux.screen()),
+        "an ended run is not shown ARMED:\n{}",
+        tmux.screen()
+    );
     assert!(!tmux.pane_dead(), "top outlives the run");
     tmux.keys(&["q"]);
     wait_for("top to quit on q", || tmux.pane_dead());
+    let left = run_files(&prefix);
+    assert!(left.is_empty(), "files of the run left behind: {left:?}");
     if let Some(b) = busy_s {
         eprintln!(
             "valhil top at 10 Hz: {b:.2} CPU s in {wall_s:.1} s ({:.1} % of one core)",

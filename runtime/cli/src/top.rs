@@ -283,7 +283,9 @@ pub fn draw(frame: &mut Frame, live: &RunView, ui: &Ui, now_ns: u64) {
     if let Some(s) = view.status {
         h.push(Span::raw(format!("{:.1} s  ", s.elapsed_s)));
     }
+    // An ended run's last feedback is not its state: its nodes are gone.
     match view.feedback {
+        _ if ended => {}
         Some(f) if f.failsafe != 0 => {
             h.push(Span::styled("FAILSAFE", Style::new().fg(Color::Red)));
         }
@@ -552,10 +554,33 @@ pub fn top(a: TopArgs) -> Result<()> {
     let mut ui = Ui::default();
     let (tx, rx) = mpsc::channel();
     let draw_period = Duration::from_secs_f64(1.0 / a.refresh_hz);
+    // SIGHUP (the ssh session dropped, the tmux window killed), SIGTERM or SIGINT end top as
+    // `q` does: the terminal restored and the run's services closed, so it leaves no files of
+    // the run in /dev/shm (the default action would kill it without that).
+    // The terminal is read on a thread of its own: on a terminal that hung up, crossterm's
+    // `event::poll` spins and never returns (seen under tmux kill-session), and the loop must
+    // still see the stop flag. The thread ends with the process.
+    let stop = crate::stop_flag()?;
+    let (key_tx, key_rx) = mpsc::channel();
+    std::thread::Builder::new()
+        .name("top-terminal".into())
+        .spawn(move || {
+            loop {
+                let ev = event::read();
+                let failed = ev.is_err();
+                if key_tx.send(ev).is_err() || failed {
+                    return;
+                }
+            }
+        })
+        .context("starting the terminal reader")?;
     let mut terminal = ratatui::init();
     let result = (|| -> Result<()> {
         let mut drawn: Option<Instant> = None;
         loop {
+            if stop.load(std::sync::atomic::Ordering::SeqCst) {
+                return Ok(());
+            }
             monitor.poll(&mut view)?;
             while let Ok(line) = rx.try_recv() {
                 ui.message = Some(line);
@@ -564,8 +589,16 @@ pub fn top(a: TopArgs) -> Result<()> {
                 drawn = Some(Instant::now());
                 terminal.draw(|f| draw(f, &view, &ui, now_ns()))?;
             }
-            if event::poll(POLL_PERIOD)?
-                && let TermEvent::Key(k) = event::read()?
+            let ev = match key_rx.recv_timeout(POLL_PERIOD) {
+                Ok(ev) => ev.context("reading the terminal")?,
+                Err(mpsc::RecvTimeoutError::Timeout) => continue,
+                Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    anyhow::bail!("the terminal reader stopped")
+                }
+            };
+            // Any event (a resize too) redraws at once.
+            drawn = None;
+            if let TermEvent::Key(k) = ev
                 && k.kind == KeyEventKind::Press
             {
                 let ctrl = k.modifiers.contains(KeyModifiers::CONTROL);
@@ -577,7 +610,6 @@ pub fn top(a: TopArgs) -> Result<()> {
                         spawn_request(monitor.prefix(), r, tx.clone());
                     }
                 }
-                drawn = None;
             }
         }
     })();
@@ -781,6 +813,11 @@ mod tests {
         v.on_status(&s);
         let lines = screen(&v, &Ui::default(), 80, 24);
         assert!(lines[0].contains("RUN ENDED"), "{}", lines[0]);
+        assert!(
+            v.feedback.is_some_and(|f| f.armed != 0) && !lines[0].contains("ARMED"),
+            "the last feedback said armed; an ended run is not: {}",
+            lines[0]
+        );
         // Smaller than 80x24 must not panic.
         let _ = screen(&v, &Ui::default(), 20, 5);
     }

@@ -221,13 +221,23 @@ impl RunView {
             code: e.kind(),
             text: e.message().to_string(),
         };
-        if line.code == Some(EventCode::Failsafe) {
+        if line.code == Some(EventCode::Failsafe)
+            && self
+                .last_failsafe
+                .as_ref()
+                .is_none_or(|f| f.timestamp_ns <= line.timestamp_ns)
+        {
             self.last_failsafe = Some(line.clone());
         }
-        if self.events.len() == MAX_EVENTS {
-            self.events.pop_back();
-        }
-        self.events.push_front(line);
+        // Newest first by stamp, not by arrival: each node's events come in order, but a late
+        // subscriber gets each publisher's history whenever that publisher connects it.
+        let at = self
+            .events
+            .iter()
+            .position(|x| x.timestamp_ns <= line.timestamp_ns)
+            .unwrap_or(self.events.len());
+        self.events.insert(at, line);
+        self.events.truncate(MAX_EVENTS);
     }
 
     /// Horizontal distance from the position (the plant's truth if there is one, else the
@@ -361,6 +371,30 @@ pub fn live_runs() -> Vec<String> {
 mod tests {
     use super::*;
     use crate::ipc::samples::Sample;
+
+    /// Histories handed over one publisher after another still list newest first.
+    #[test]
+    fn events_arriving_out_of_order_are_listed_by_their_stamps() {
+        let mut v = RunView::new("t");
+        for (t, node) in [
+            (60, NodeId::Control),
+            (2, NodeId::Control),
+            (61, NodeId::Actuators),
+            (9, NodeId::Actuators),
+            (30, NodeId::Plant),
+        ] {
+            let mut e = Event::new(
+                EventLevel::Info,
+                EventCode::NodeStart,
+                node,
+                &format!("{t}"),
+            );
+            e.stamp(t, t);
+            v.on_event(&e);
+        }
+        let order: Vec<&str> = v.events.iter().map(|e| e.text.as_str()).collect();
+        assert_eq!(order, ["61", "60", "30", "9", "2"]);
+    }
 
     #[test]
     fn events_are_kept_newest_first_and_bounded() {

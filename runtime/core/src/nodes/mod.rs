@@ -321,8 +321,15 @@ pub struct NodeContext {
     pub stop: Arc<AtomicBool>,
     name: NodeName,
     events: crate::ipc::services::SamplePublisher<Event>,
+    /// When the events publisher last connected late subscribers (ns; see [`step`]).
+    events_connected_ns: u64,
     rt: Option<KernelRt>,
 }
+
+/// How often a node's events publisher connects the subscribers that joined since (ns): the
+/// events history reaches a late `valhil top` or logger within this, not only at the node's
+/// next event (which, in a steady flight, may never come).
+pub const EVENTS_CONNECT_PERIOD_NS: u64 = 250_000_000;
 
 impl NodeContext {
     /// Opens the services of run `prefix` for `node`.
@@ -339,6 +346,7 @@ impl NodeContext {
             stop,
             name: node,
             events,
+            events_connected_ns: 0,
             rt: None,
         })
     }
@@ -575,6 +583,10 @@ fn step<N: Node, P: Ports<N>>(
     tick: &Tick,
     error: &mut Option<anyhow::Error>,
 ) -> ControlFlow<()> {
+    if tick.wake_ns.saturating_sub(ctx.events_connected_ns) >= EVENTS_CONNECT_PERIOD_NS {
+        ctx.events_connected_ns = tick.wake_ns;
+        let _ = ctx.events.update_connections();
+    }
     let input = ports.read();
     match node.tick(tick, input, ctx) {
         Ok(out) => {
