@@ -22,6 +22,7 @@
 //! | `health/<node>/…` | `health/<node>` | `rate_hz`, `jitter_p99_us`, `exec_p99_us`, … |
 //! | `run/status/…` | `status` | the supervisor's view: `bus_load_pct`, `node/<node>/state`, `restarts`, … |
 //! | `events` | `events`, `operator` | `TextLog` with the event's level |
+//! | `params/<key>` | config, `params` | each live parameter (`valhil param`), the key's dots as `/` (`params/control/val/roll/kp`): its value at the start, then every accepted change at its stamp |
 //! | `world/vehicle` | `truth` | `Transform3D`: position and ZYX Euler attitude |
 //! | `world/vehicle/arms` | `truth` | `LineStrips3D`: the four arms at their current lengths |
 //! | `world/vehicle/rotors` | `truth` | `Points3D`: the rotors at the arms' ends |
@@ -50,7 +51,7 @@ use rerun::sink::{FileSink, GrpcSink, GrpcSinkConnectionState, LogSink, SinkFlus
 use rerun::{RecordingStream, RecordingStreamBuilder, TimeColumn};
 use valhil_core::ipc::samples::{
     ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, OperatorCode,
-    OperatorCommand, PlantTruth, RunStatus, Sample, SetpointSample, StateEstimate,
+    OperatorCommand, ParamChange, PlantTruth, RunStatus, Sample, SetpointSample, StateEstimate,
 };
 use valhil_core::ipc::services::{SampleSubscriber, ServiceError, ServiceSet, Stream};
 
@@ -97,6 +98,10 @@ pub struct LoggerOptions {
     pub waypoints_m: Vec<[f64; 2]>,
     /// The mission's flight altitude (m).
     pub altitude_m: f64,
+    /// The live parameters' values at the start (`valhil_core::params::live_keys`), logged at
+    /// time 0 under `params/<key>` so each later change on the `params` stream is a step
+    /// from them.
+    pub params: Vec<(String, f64)>,
     /// How often the subscribers are drained.
     pub tick: Duration,
     /// How often the gathered samples are sent to Rerun.
@@ -114,6 +119,7 @@ impl LoggerOptions {
             connect: None,
             waypoints_m: Vec::new(),
             altitude_m: 0.0,
+            params: Vec::new(),
             tick: Duration::from_millis(20),
             batch: Duration::from_secs(1),
             flush: Duration::from_secs(1),
@@ -268,8 +274,12 @@ pub struct Logger {
     health: Vec<ScalarStream<LoopHealth>>,
     events: SampleSubscriber<Event>,
     operator: SampleSubscriber<OperatorCommand>,
+    params: SampleSubscriber<ParamChange>,
     pending_events: Vec<Event>,
     pending_operator: Vec<OperatorCommand>,
+    pending_params: Vec<ParamChange>,
+    /// The start values, until they are logged (at the first send with a time origin).
+    initial_params: Vec<(String, f64)>,
     trajectory: Vec<[f32; 3]>,
     last_trajectory_ns: Option<u64>,
     t0: Option<u64>,
@@ -303,9 +313,11 @@ impl Logger {
             ScalarStream::new(&services, Stream::Status, "run/status")?,
             services.subscriber::<Event>(Stream::Events)?,
             services.subscriber::<OperatorCommand>(Stream::Operator)?,
+            services.subscriber::<ParamChange>(Stream::Params)?,
         );
         let rec = open_recording(opts)?;
-        let (state, setpoint, command, feedback, truth, status, events, operator) = logger_streams;
+        let (state, setpoint, command, feedback, truth, status, events, operator, params) =
+            logger_streams;
         let logger = Self {
             rec,
             rrd: opts.rrd.clone(),
@@ -318,8 +330,11 @@ impl Logger {
             health,
             events,
             operator,
+            params,
             pending_events: Vec::new(),
             pending_operator: Vec::new(),
+            pending_params: Vec::new(),
+            initial_params: opts.params.clone(),
             trajectory: Vec::new(),
             last_trajectory_ns: None,
             t0: None,
@@ -354,6 +369,8 @@ impl Logger {
         n += self.events.drain(|e| ev.push(*e))?;
         let op = &mut self.pending_operator;
         n += self.operator.drain(|o| op.push(*o))?;
+        let pp = &mut self.pending_params;
+        n += self.params.drain(|p| pp.push(*p))?;
         Ok(n)
     }
 
@@ -367,6 +384,7 @@ impl Logger {
             self.status.first_ns(),
             self.pending_events.first().map(|e| e.timestamp_ns),
             self.pending_operator.first().map(|o| o.timestamp_ns),
+            self.pending_params.first().map(|p| p.timestamp_ns),
         ]
         .into_iter()
         .chain(self.health.iter().map(ScalarStream::first_ns))
@@ -384,6 +402,7 @@ impl Logger {
         };
         self.send_scene(t0)?;
         self.send_events(t0)?;
+        self.send_params(t0)?;
         let rec = &self.rec;
         self.state.send(rec, t0)?;
         self.setpoint.send(rec, t0)?;
@@ -460,6 +479,26 @@ impl Logger {
         Ok(())
     }
 
+    /// The start values (once, at time 0), then each change at its stamp.
+    fn send_params(&mut self, t0: u64) -> Result<(), LoggerError> {
+        let rec = &self.rec;
+        if !self.initial_params.is_empty() {
+            rec.set_duration_secs("time", 0.0);
+            rec.set_time_sequence("sequence", 0);
+            for (key, value) in self.initial_params.drain(..) {
+                rec.log(param_entity(&key), &rerun::Scalars::single(value))
+                    .map_err(LoggerError::rec)?;
+            }
+        }
+        for p in self.pending_params.drain(..) {
+            rec.set_duration_secs("time", since(p.timestamp_ns, t0) as f64 / 1e9);
+            rec.set_time_sequence("sequence", seq_i64(p.sequence));
+            rec.log(param_entity(p.key()), &rerun::Scalars::single(p.value))
+                .map_err(LoggerError::rec)?;
+        }
+        Ok(())
+    }
+
     fn send_events(&mut self, t0: u64) -> Result<(), LoggerError> {
         let rec = &self.rec;
         for e in self.pending_events.drain(..) {
@@ -519,6 +558,7 @@ impl Logger {
         for (name, st) in [
             (Stream::Events.name(), self.events.stats()),
             (Stream::Operator.name(), self.operator.stats()),
+            (Stream::Params.name(), self.params.stats()),
         ] {
             v.push(StreamCount {
                 stream: name,
@@ -533,6 +573,15 @@ impl Logger {
     pub fn rrd(&self) -> &std::path::Path {
         &self.rrd
     }
+}
+
+/// The entity of live parameter `key`: `params/` and the key with its dots as `/`.
+///
+/// ```
+/// assert_eq!(valhil_logger::param_entity("control.val.roll.kp"), "params/control/val/roll/kp");
+/// ```
+pub fn param_entity(key: &str) -> String {
+    format!("params/{}", key.replace('.', "/"))
 }
 
 /// The mission's waypoints at the flight altitude, as a static line and points (`world/path`).

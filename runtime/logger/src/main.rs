@@ -133,6 +133,14 @@ fn main() -> Result<()> {
     opts.connect = args.connect.clone();
     opts.waypoints_m = cfg.mission.waypoints_m.clone();
     opts.altitude_m = cfg.mission.altitude_m;
+    opts.params = valhil_core::params::live_keys(&cfg)
+        .into_iter()
+        .filter_map(|k| {
+            valhil_core::params::get(&cfg, &k.key)
+                .ok()
+                .map(|v| (k.key, v))
+        })
+        .collect();
     opts.batch = std::time::Duration::from_millis(args.batch_ms.max(1));
 
     let stop = Arc::new(AtomicBool::new(false));

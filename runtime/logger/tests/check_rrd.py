@@ -4,7 +4,7 @@
 - "static": the entities with static data;
 - "queried": for each entity named on the command line, the rows it holds on the index
   timeline, read through rerun-sdk's dataframe reader (DataFusion: rerun-sdk[datafusion]);
-- "range": for those entities, the smallest and largest scalar, and the last one.
+- "range": for those entities, the smallest and largest scalar, and the last one (null for a NaN).
 
     python check_rrd.py [--index TIMELINE] RUN.rrd vehicle/truth/position_m/z ...
 
@@ -56,6 +56,10 @@ def main() -> None:
                     pc.max(values).as_py(),
                     values[len(values) - 1].as_py(),
                 ]
+    # A NaN (a figure not known yet, as `sensor_to_esc_us` before the first ESC command) is
+    # not JSON: it is printed as null.
+    for entity, r in ranges.items():
+        ranges[entity] = [None if v is None or v != v else v for v in r]
     print(json.dumps({"rows": rows, "static": static, "queried": queried, "range": ranges}))
 
 

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 use valhil_core::ipc::samples::{
-    Event, EventCode, EventLevel, NodeId, PlantTruth, Sample, StateEstimate,
+    Event, EventCode, EventLevel, NodeId, ParamChange, PlantTruth, Sample, StateEstimate,
 };
 use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::run::{lines_of, scratch, serial, valhil};
@@ -171,7 +171,8 @@ fn stream_count(report: &Value, stream: &str) -> (u64, u64) {
 }
 
 /// Every published sample is logged, gaps are counted as lost, SIGTERM drains what is
-/// queued before exit, and the file reads back with the exact row counts.
+/// queued before exit, and the file reads back with the exact row counts; a live parameter
+/// change is a step from the config's start value under `params/<key>`.
 #[test]
 fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     let _one = serial();
@@ -199,6 +200,14 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
             "test warning",
         ))
         .expect("event");
+    // A live parameter change, as the supervisor forwards an accepted `valhil param set` (the
+    // publisher kept, as the supervisor keeps it: a sample of a dropped publisher is gone).
+    let mut params = services
+        .publisher::<ParamChange>(Stream::Params)
+        .expect("params publisher");
+    params
+        .publish_stamped(ParamChange::new("control.val.roll.kp", 9.0).expect("a key"))
+        .expect("param");
     // 400 samples fit in the logger's 512-sample buffers: none may be lost, however late it
     // drains.
     for i in 0..400 {
@@ -225,6 +234,7 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     assert_eq!(stream_count(&report, "state"), (401, 100), "{report}");
     assert_eq!(stream_count(&report, "truth"), (400, 0), "{report}");
     assert_eq!(stream_count(&report, "events"), (1, 0), "{report}");
+    assert_eq!(stream_count(&report, "params"), (1, 0), "{report}");
     assert_eq!(report["lost"], 100, "{report}");
 
     rerun(&cli, &["rrd", "verify"], &rrd);
@@ -235,9 +245,24 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
             "vehicle/state/position_m/x",
             "vehicle/truth/position_m/x",
             "vehicle/truth/arm_m/4",
+            "params/control/val/roll/kp",
+            "params/run/watchdog_timeout_s",
         ],
     );
     assert_eq!(doc["queried"]["vehicle/state/position_m/x"], 401, "{doc}");
+    // The start value of the built-in config (deploy/sim.toml: 6), then the change to 9; a
+    // key that did not change has its start value only.
+    let roll = "params/control/val/roll/kp";
+    assert_eq!(doc["queried"][roll], 2, "{doc}");
+    assert_eq!(
+        (
+            doc["range"][roll][0].as_f64(),
+            doc["range"][roll][1].as_f64()
+        ),
+        (Some(6.0), Some(9.0)),
+        "{doc}"
+    );
+    assert_eq!(doc["queried"]["params/run/watchdog_timeout_s"], 1, "{doc}");
     assert_eq!(doc["queried"]["vehicle/truth/position_m/x"], 400, "{doc}");
     // A constant: only the ends of each batch's run of equal values are stored.
     let constant = doc["queried"]["vehicle/truth/arm_m/4"]
