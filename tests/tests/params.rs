@@ -182,3 +182,69 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Without `--duration` a run lasts as long as its mission may (take-off timeout, path and
+/// hold, plus 10 s), and ends when the mission does. A path speed lowered in flight lengthens
+/// the path, and the run waits for it: at the config's 0.5 m/s over 1 m the limit is
+/// 6 + 2 + 0.5 + 10 = 18.5 s, and at 0.06 m/s, set during the take-off (the path starts 6 s
+/// after arming; the change took about 3 s to arrive here), the path alone takes 16.7 s.
+/// Seen on the `setpoint` stream while the run flies: the mission reaches its end (phase
+/// `done`) before the run ends, later than the start limit, which a run that kept it would
+/// have cut off.
+#[test]
+fn a_lowered_path_speed_lengthens_a_run_without_duration() {
+    use valhil_core::ipc::samples::{PhaseCode, SetpointSample};
+    use valhil_core::ipc::services::{ServiceSet, Stream};
+
+    let _one = serial();
+    let dir = scratch("params-speed");
+    let prefix = unique("prs");
+    let cfg = write_config(
+        &dir,
+        "p.toml",
+        &format!(
+            "[run]\nprefix = '{prefix}'\npayload_kg = 0.5\nauto_arm = true\nsimulated_plant = true\n\
+             [run.tic]\nports = ['emulated']\n\
+             [mission]\naltitude_m = 1.0\ntakeoff_timeout_s = 6.0\nwaypoints_m = [[0.0, 0.0], [1.0, 0.0]]\n\
+             path_speed_m_s = 0.5\nhold_s = 0.5\n"
+        ),
+    );
+    let mut run = Run::builder(&dir)
+        .bus(&format!("shm:{prefix}"))
+        .config(&cfg)
+        .spawn();
+    wait_for("the run to answer valhil param", || {
+        param(&prefix, &["get", "mission.path_speed_m_s"], &dir).0 == Some(0)
+    });
+    let services = ServiceSet::builder()
+        .prefix(&prefix)
+        .node_name("params-test")
+        .build()
+        .expect("the run's services");
+    let mut setpoints = services
+        .subscriber::<SetpointSample>(Stream::Setpoint)
+        .expect("a setpoint subscriber");
+    let (code, out, err) = param(&prefix, &["set", "mission.path_speed_m_s", "0.06"], &dir);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(out.contains("the control node applies it"), "{out}");
+    wait_for("the control node to apply the change", || {
+        run.log_has("[control] Info: param mission.path_speed_m_s: 0.5 -> 0.06 at tick ")
+    });
+    let mut done = false;
+    wait_for("the mission's end or the run's", || {
+        let _ = setpoints.drain(|sp| {
+            done |= PhaseCode::from_code(sp.phase) == Some(PhaseCode::Done);
+        });
+        done || run.ended()
+    });
+    assert!(done, "the run ended before its mission: {}", run.text());
+    let f = run.wait();
+    assert_eq!(f.code, Some(0), "{}", f.stderr);
+    let s = f.summary();
+    let d = s["duration_s"].as_f64().unwrap_or(0.0);
+    assert!(
+        d > 18.5,
+        "the mission outlasted the start limit: {d} s: {s}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

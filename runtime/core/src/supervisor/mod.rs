@@ -43,6 +43,18 @@ use std::time::Duration;
 
 use valhil_plant::params::Airframe;
 
+/// The supervisor's log line of an answered request of a running run: `valhil run: inject:
+/// applied …` or `valhil run: param: refused …`.
+///
+/// ```
+/// use valhil_core::supervisor::reply_line;
+/// assert_eq!(reply_line("param", false, "no"), "valhil run: param: refused no");
+/// ```
+pub fn reply_line(what: &str, accepted: bool, text: &str) -> String {
+    let verdict = if accepted { "applied" } else { "refused" };
+    format!("valhil run: {what}: {verdict} {text}")
+}
+
 /// The built-in configuration of `valhil run` without `--config`: `deploy/sim.toml`.
 pub const SIM_TOML: &str = include_str!("../../../../deploy/sim.toml");
 

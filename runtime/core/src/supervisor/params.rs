@@ -36,6 +36,11 @@ impl LiveParams {
         })
     }
 
+    /// The run's config with the changes accepted so far.
+    pub(super) fn config(&self) -> &Config {
+        &self.cfg
+    }
+
     /// The run's record of changes (for the control node's environment).
     pub(super) fn file(&self) -> &Path {
         &self.file
@@ -53,14 +58,10 @@ impl LiveParams {
         server.serve(|req| {
             let reply = handle(req, now_run_s, cfg, file, changes, publisher);
             if req.action == ParamAction::Set.code() {
-                log(&format!(
-                    "valhil run: param: {} {}",
-                    if reply.accepted != 0 {
-                        "applied"
-                    } else {
-                        "refused"
-                    },
-                    reply.text()
+                log(&super::reply_line(
+                    "param",
+                    reply.accepted != 0,
+                    reply.text(),
                 ));
             }
             reply

@@ -393,10 +393,16 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     let mut cmd_sub = services.subscriber::<ActuatorCommand>(Stream::Command)?;
     let mut fb_sub = services.subscriber::<ActuatorFeedback>(Stream::Feedback)?;
     let mut ev_sub = services.subscriber::<Event>(Stream::Events)?;
-    let mut ev_pub = services.publisher::<Event>(Stream::Events)?;
-    let mut report = |level: EventLevel, code: EventCode, text: &str| {
+    // Shared by `report` and the loop, which connects late subscribers (a `valhil top`
+    // attached now) to its history as the nodes do (crate::nodes::EVENTS_CONNECT_PERIOD_NS).
+    let ev_pub = std::cell::RefCell::new(services.publisher::<Event>(Stream::Events)?);
+    let mut ev_connected_ns = 0u64;
+    let report = |level: EventLevel, code: EventCode, text: &str| {
         eprintln!("valhil run: {text}");
-        let _ = ev_pub.publish_stamped(Event::new(level, code, NodeId::Supervisor, text));
+        let _ =
+            ev_pub
+                .borrow_mut()
+                .publish_stamped(Event::new(level, code, NodeId::Supervisor, text));
     };
     let mut health_subs = Vec::new();
     for spec in &NODES {
@@ -538,9 +544,12 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
     }
 
     let t0 = Instant::now();
-    let limit_s = opts
-        .duration_s
-        .unwrap_or(cfg.mission.max_duration_s() + 10.0);
+    // Without --duration the run lasts as long as the mission may, by the live config: a path
+    // speed lowered in flight (`valhil param set mission.path_speed_m_s`) lengthens it.
+    let limit_s = |live: &super::params::LiveParams| {
+        opts.duration_s
+            .unwrap_or(live.config().mission.max_duration_s() + 10.0)
+    };
     let mut flight = FlightTally::new(cfg.mission.altitude_m);
     let mut failures = 0u32;
     let mut restarts = 0u32;
@@ -558,6 +567,11 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         let _ = truth_sub.drain(|t| flight.truth(t));
         let _ = fb_sub.drain(|f| flight.feedback(f));
         let _ = ev_sub.drain(&mut log_event);
+        let now_ns = valhil_drivers::can::monotonic_ns();
+        if now_ns.saturating_sub(ev_connected_ns) >= crate::nodes::EVENTS_CONNECT_PERIOD_NS {
+            ev_connected_ns = now_ns;
+            let _ = ev_pub.borrow().update_connections();
+        }
         // Live faults (`valhil inject`): checked and applied, or refused with the reason.
         let now_run_s = run_time_s(valhil_drivers::can::monotonic_ns(), run_start_ns);
         let mut cleared = Vec::new();
@@ -572,13 +586,8 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
                 &mut cleared,
             );
             eprintln!(
-                "valhil run: inject: {} {}",
-                if reply.accepted != 0 {
-                    "applied"
-                } else {
-                    "refused"
-                },
-                reply.text()
+                "{}",
+                super::reply_line("inject", reply.accepted != 0, reply.text())
             );
             reply
         });
@@ -785,7 +794,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             || done
             || fatal.is_some()
             || start_failure.is_some()
-            || elapsed >= limit_s
+            || elapsed >= limit_s(&live_params)
         {
             break;
         }
