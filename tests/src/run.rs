@@ -72,6 +72,30 @@ pub fn write_config(dir: &Path, name: &str, text: &str) -> PathBuf {
     p
 }
 
+/// The iceoryx2 files whose names start with `start` (a run's `valhil_<prefix>_`, the shm
+/// bus's `valhil_bus_`), in /dev/shm and under iceoryx2's root directory /tmp/iceoryx2,
+/// sorted.
+pub fn iceoryx2_files(start: &str) -> Vec<PathBuf> {
+    fn walk(dir: &Path, start: &str, out: &mut Vec<PathBuf>) {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, start, out);
+            } else if e.file_name().to_string_lossy().starts_with(start) {
+                out.push(p);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(Path::new("/dev/shm"), start, &mut out);
+    walk(Path::new("/tmp/iceoryx2"), start, &mut out);
+    out.sort();
+    out
+}
+
 /// Waits until `f` holds, polling every 10 ms; panics naming `what` after [`DEADLINE`].
 pub fn wait_for(what: &str, mut f: impl FnMut() -> bool) {
     let t0 = Instant::now();

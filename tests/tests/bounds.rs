@@ -4,12 +4,12 @@
 //! asserts a time.
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use valhil_tests::run::{Run, scratch, serial, signal, unique, write_config};
+use valhil_tests::run::{Run, iceoryx2_files, scratch, serial, signal, unique, write_config};
 use valhil_tests::valhil_bin;
 
 /// A plant stepper speed the Tic boards cannot be set to (1 m/s is 2e9 Tic speed units at
@@ -73,23 +73,7 @@ fn a_tic_setup_failure_is_a_start_failure_of_the_run() {
 /// Files of the shm bus's iceoryx2 domain (`valhil_bus_…`) in `/dev/shm` and under
 /// iceoryx2's root directory.
 fn bus_files() -> BTreeSet<PathBuf> {
-    fn walk(dir: &Path, out: &mut BTreeSet<PathBuf>) {
-        let Ok(rd) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(&p, out);
-            } else if e.file_name().to_string_lossy().starts_with("valhil_bus_") {
-                out.insert(p);
-            }
-        }
-    }
-    let mut out = BTreeSet::new();
-    walk(Path::new("/dev/shm"), &mut out);
-    walk(Path::new("/tmp/iceoryx2"), &mut out);
-    out
+    iceoryx2_files("valhil_bus_").into_iter().collect()
 }
 
 /// A shm bus participant (`valhil emulate esc`) killed with SIGKILL: its bus files carry

@@ -8,7 +8,9 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 use valhil_core::monitor::{Monitor, RunView};
-use valhil_tests::run::{Run, node_pids, scratch, serial, unique, wait_for, write_config};
+use valhil_tests::run::{
+    Run, iceoryx2_files, node_pids, scratch, serial, unique, wait_for, write_config,
+};
 use valhil_tests::valhil_bin;
 
 /// The tmux target of session `name`'s current window: `=` for the exact session name (a bare
@@ -142,28 +144,6 @@ impl Drop for Tmux {
 /// Whether the header (the first line) does not say ARMED.
 fn s_is_not_armed(screen: &str) -> bool {
     screen.lines().next().is_some_and(|l| !l.contains("ARMED"))
-}
-
-/// The run's iceoryx2 files (`valhil_<prefix>_…`) in /dev/shm and under /tmp/iceoryx2.
-fn run_files(prefix: &str) -> Vec<std::path::PathBuf> {
-    fn walk(dir: &Path, start: &str, out: &mut Vec<std::path::PathBuf>) {
-        let Ok(rd) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(&p, start, out);
-            } else if e.file_name().to_string_lossy().starts_with(start) {
-                out.push(p);
-            }
-        }
-    }
-    let start = valhil_core::ipc::services::file_prefix(prefix);
-    let mut out = Vec::new();
-    walk(Path::new("/dev/shm"), &start, &mut out);
-    walk(Path::new("/tmp/iceoryx2"), &start, &mut out);
-    out
 }
 
 /// The line of the screen that starts with `start`.
@@ -308,7 +288,7 @@ fn top_in_tmux_shows_a_live_run_arms_it_and_sees_it_end() {
     assert!(!tmux.pane_dead(), "top outlives the run");
     tmux.keys(&["q"]);
     wait_for("top to quit on q", || tmux.pane_dead());
-    let left = run_files(&prefix);
+    let left = iceoryx2_files(&valhil_core::ipc::services::file_prefix(&prefix));
     assert!(left.is_empty(), "files of the run left behind: {left:?}");
     if let Some(b) = busy_s {
         eprintln!(
