@@ -1,22 +1,46 @@
-//! `valhil run` journals its control node and `valhil replay` replays the journal to zero
-//! differences: once with `--journal`, once with `run.journal = true` in the config. The
-//! other three nodes are not journaled yet.
+//! `valhil run` journals its control, actuators and sensors nodes and `valhil replay` replays
+//! each journal to zero differences: once with `--journal` on the timer schedule, once with
+//! `run.journal = true` on the triggered one. A changed key shows as a difference in each
+//! node; a control node killed and restarted leaves one journal per incarnation; a run with an
+//! ESC gone silent replays its failsafe at the recorded tick. The plant is not journaled.
 
 use std::path::{Path, PathBuf};
 
 use valhil_tests::run::{Run, scratch, serial, unique, valhil, write_config};
 
-/// Records a short run in `tag`'s scratch folder (`extra` args, `journal_key` in the
-/// config), returns the journal the summary lists and the tick count the control node
-/// reported for it.
-fn record(tag: &str, extra: &[&str], journal_key: bool) -> (PathBuf, u64, PathBuf) {
+/// The journaled nodes, in the order the summary lists their journals (sorted by name).
+const JOURNALED: [&str; 3] = ["actuators", "control", "sensors"];
+
+/// The tick count a node reported for its journal when it closed it: the line
+/// "[<node>] Info: journal <path>: <n> ticks, <bytes> bytes" on the run's stderr.
+fn reported_ticks(stderr: &str, path: &Path) -> u64 {
+    let line = stderr
+        .lines()
+        .find(|l| l.contains(&format!("journal {}: ", path.display())))
+        .unwrap_or_else(|| panic!("no journal report in:\n{stderr}"));
+    line.rsplit(": ")
+        .next()
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{line}"))
+}
+
+/// Records a short run in `tag`'s scratch folder (`extra` args, `journal_key` and `more`
+/// in the config's `[run]`), returns each journaled node's journal (as the summary lists
+/// them: one per node) with the tick count the node reported for it.
+fn record(
+    tag: &str,
+    extra: &[&str],
+    journal_key: bool,
+    more: &str,
+) -> (Vec<(PathBuf, u64)>, PathBuf) {
     let dir = scratch(tag);
     let prefix = unique(tag);
     let cfg = write_config(
         &dir,
         "run.toml",
         &format!(
-            "[run]\nprefix = \"{prefix}\"\nauto_arm = true\npayload_kg = 0.0\njournal = {journal_key}\n"
+            "[run]\nprefix = \"{prefix}\"\nauto_arm = true\npayload_kg = 0.0\njournal = {journal_key}\n{more}"
         ),
     );
     let out = Run::builder(&dir)
@@ -27,71 +51,144 @@ fn record(tag: &str, extra: &[&str], journal_key: bool) -> (PathBuf, u64, PathBu
         .output();
     assert_eq!(out.code, Some(0), "{}", out.stderr);
     let s = out.summary();
-    let journals = s["journals"].as_array().expect("journals in the summary");
-    assert_eq!(journals.len(), 1, "{s}");
-    let path = PathBuf::from(journals[0].as_str().unwrap());
-    assert_eq!(
-        path,
-        PathBuf::from(s["run_dir"].as_str().unwrap()).join("control-1.journal")
-    );
-    // "[control] Info: journal <path>: <n> ticks, <bytes> bytes"
-    let line = out
-        .stderr
-        .lines()
-        .find(|l| l.contains(&format!("journal {}: ", path.display())))
-        .unwrap_or_else(|| panic!("no journal report in:\n{}", out.stderr));
-    let ticks: u64 = line
-        .rsplit(": ")
-        .next()
-        .and_then(|t| t.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("{line}"));
-    assert!(ticks > 1000, "{line}");
-    (path, ticks, dir)
+    let run_dir = PathBuf::from(s["run_dir"].as_str().unwrap());
+    let journals: Vec<PathBuf> = s["journals"]
+        .as_array()
+        .expect("journals in the summary")
+        .iter()
+        .map(|j| PathBuf::from(j.as_str().unwrap()))
+        .collect();
+    let expected: Vec<PathBuf> = JOURNALED
+        .iter()
+        .map(|n| run_dir.join(format!("{n}-1.journal")))
+        .collect();
+    assert_eq!(journals, expected, "{s}");
+    let figures = s["journal_figures"].as_array().expect("journal figures");
+    let journals = journals
+        .into_iter()
+        .zip(figures)
+        .zip(JOURNALED)
+        .map(|((p, f), node)| {
+            let ticks = reported_ticks(&out.stderr, &p);
+            // 3 s at 400 Hz (actuators) or 1 kHz, or triggered at the AHRS's 200 Hz.
+            assert!(ticks > 300, "{}: {ticks} ticks", p.display());
+            // The summary's figures come from the journal's header.
+            assert_eq!(f["path"].as_str(), p.to_str(), "{f}");
+            assert_eq!(f["node"], node, "{f}");
+            assert_eq!(f["records"].as_u64(), Some(ticks), "{f}");
+            assert_eq!(f["complete"], true, "{f}");
+            let span = f["span_s"].as_f64().unwrap();
+            assert!(span > 2.0 && span < 4.0, "{f}");
+            let mb = f["mb_per_min"].as_f64().unwrap();
+            let bytes = f["bytes"].as_f64().unwrap();
+            assert!((mb - bytes / 1e6 / span * 60.0).abs() < 1e-9, "{f}");
+            (p, ticks)
+        })
+        .collect();
+    (journals, dir)
 }
 
-fn replays_identically(path: &Path, ticks: u64, dir: &Path) {
-    let o = valhil(&["replay", path.to_str().unwrap()], dir);
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(
+/// The stdout of `valhil replay args`, asserting its exit status.
+fn replay(args: &[&str], dir: &Path, ok: bool) -> String {
+    let o = valhil(args, dir);
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert_eq!(
         o.status.success(),
-        "{out}{}",
+        ok,
+        "valhil {args:?}:\n{out}{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    out
+}
+
+/// Each journal replays to zero differences over as many ticks as its node ran; a changed
+/// key that acts on a node's step shows as a difference, open loop.
+fn replays_identically(journals: &[(PathBuf, u64)], dir: &Path) {
+    for (path, ticks) in journals {
+        let out = replay(&["replay", path.to_str().unwrap()], dir, true);
+        assert!(
+            out.contains(&format!("ticks replayed: {ticks}, identical: {ticks}")),
+            "{out}"
+        );
+    }
+    // The whole run folder at once: every journal, each identical.
+    let run_dir = journals[0].0.parent().unwrap().to_str().unwrap();
+    let out = replay(&["replay", run_dir], dir, true);
+    assert_eq!(out.matches("identical: every output").count(), 3, "{out}");
+    // One node's journals only.
+    let out = replay(&["replay", run_dir, "--node", "actuators"], dir, true);
     assert!(
-        out.contains(&format!("ticks replayed: {ticks}, identical: {ticks}")),
+        out.contains("(actuators node") && !out.contains("(control node"),
         "{out}"
     );
-    // A changed gain on the same journal differs, and says it is open loop.
-    let o = valhil(
-        &[
-            "replay",
-            path.to_str().unwrap(),
-            "--set",
-            "control.val.roll.kp=7.5",
-        ],
+    // The actuators armed (auto-arm) and the replay armed them at the same tick.
+    let armed = out
+        .lines()
+        .find(|l| l.trim_start().starts_with("armed: recorded at record"))
+        .unwrap_or_else(|| panic!("{out}"));
+    let (rec, rep) = armed.split_once(", replayed ").unwrap();
+    assert_eq!(rec.split("recorded ").nth(1), Some(rep), "{armed}");
+    // A changed roll gain: the control node's outputs differ, and it says it is open loop.
+    let control = journals[1].0.to_str().unwrap();
+    let out = replay(
+        &["replay", control, "--set", "control.val.roll.kp=7.5"],
         dir,
+        false,
     );
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(!o.status.success(), "{out}");
     assert!(
         out.contains("open loop") && out.contains("first divergence"),
         "{out}"
     );
+    // A w_max the 2 kg vehicle cannot hover on: the actuators refuse to arm, so their
+    // feedback (armed) and their ESC frames differ from the recording.
+    let actuators = journals[0].0.to_str().unwrap();
+    let out = replay(
+        &["replay", actuators, "--set", "plant.omega_max_rad_s=300"],
+        dir,
+        false,
+    );
+    assert!(
+        out.contains("field feedback.armed: recorded 1, replayed 0"),
+        "{out}"
+    );
+    assert!(
+        out.contains("armed: recorded at record") && out.contains("replayed never"),
+        "{out}"
+    );
+    assert!(out.contains("tx[0].data: differs"), "{out}");
+    // A GNSS timeout shorter than its period: the sensors publish fewer estimates.
+    let sensors = journals[2].0.to_str().unwrap();
+    let out = replay(
+        &[
+            "replay",
+            sensors,
+            "--set",
+            "run.sensor_reader.gnss_timeout_ms=20",
+        ],
+        dir,
+        false,
+    );
+    assert!(
+        out.contains("field output: recorded published, replayed none"),
+        "{out}"
+    );
 }
 
+/// On the timer schedule (the config's default).
 #[test]
 fn a_run_with_journal_replays_to_zero_differences() {
     let _one = serial();
-    let (path, ticks, dir) = record("replay-flag", &["--journal"], false);
-    replays_identically(&path, ticks, &dir);
+    let (journals, dir) = record("replay-flag", &["--journal"], false, "");
+    replays_identically(&journals, &dir);
 }
 
+/// On the triggered schedule (`deploy/sim.toml`'s), where the sensors read the bus while
+/// they wait for an AHRS solution, and the journal key instead of the flag.
 #[test]
-fn the_run_journal_key_journals_the_control_node() {
+fn the_run_journal_key_journals_every_node_on_the_triggered_schedule() {
     let _one = serial();
-    let (path, ticks, dir) = record("replay-key", &[], true);
-    replays_identically(&path, ticks, &dir);
+    let (journals, dir) = record("replay-key", &[], true, "schedule = \"triggered\"\n");
+    replays_identically(&journals, &dir);
 }
 
 /// A control node killed mid-run (`node_kill` at 1.5 s) and restarted by the supervisor
@@ -129,13 +226,15 @@ fn a_killed_and_restarted_control_node_replays_each_incarnation() {
     assert_eq!(
         journals,
         vec![
+            run_dir.join("actuators-1.journal"),
             run_dir.join("control-1.journal"),
-            run_dir.join("control-2.journal")
+            run_dir.join("control-2.journal"),
+            run_dir.join("sensors-1.journal"),
         ],
         "{}",
         out.stderr
     );
-    let first = journals[0].to_str().unwrap();
+    let first = journals[1].to_str().unwrap();
     let o = valhil(&["replay", first], &dir);
     assert!(!o.status.success(), "a killed node's journal is incomplete");
     assert!(
@@ -145,7 +244,9 @@ fn a_killed_and_restarted_control_node_replays_each_incarnation() {
     );
     for (path, extra) in [
         (first, Some("--allow-incomplete")),
-        (journals[1].to_str().unwrap(), None),
+        (journals[2].to_str().unwrap(), None),
+        (journals[0].to_str().unwrap(), None),
+        (journals[3].to_str().unwrap(), None),
     ] {
         let mut args = vec!["replay", path];
         args.extend(extra);
@@ -169,4 +270,43 @@ fn a_killed_and_restarted_control_node_replays_each_incarnation() {
             "{path}: {text}"
         );
     }
+}
+
+/// ESC 2 goes silent in hover (the `esc-silent-hover` scenario, shortened): the actuators fail
+/// safe, and their replay fails safe at the same record and tick, with every output identical.
+#[test]
+fn an_esc_gone_silent_replays_its_failsafe_at_the_recorded_tick() {
+    let _one = serial();
+    let dir = scratch("replay-failsafe");
+    let prefix = unique("rfs");
+    let cfg = write_config(
+        &dir,
+        "run.toml",
+        &format!(
+            "[run]\nprefix = \"{prefix}\"\nauto_arm = true\npayload_kg = 0.0\njournal = true\n\
+             stop_on_crash = false\n\
+             [mission]\naltitude_m = 1.0\nwaypoints_m = [[0.0, 0.0]]\nhold_s = 6.0\n\
+             [[faults]]\nkind = \"esc_silent\"\ntarget = \"esc2\"\nat_s = 2.0\n"
+        ),
+    );
+    let out = Run::builder(&dir)
+        .config(&cfg)
+        .bus(&format!("shm:{prefix}"))
+        .args(["--duration", "3"])
+        .output();
+    let s = out.summary();
+    assert!(s["failsafes"].as_u64().unwrap_or(0) >= 1, "{}", out.stderr);
+    let run_dir = PathBuf::from(s["run_dir"].as_str().unwrap());
+    let actuators = run_dir.join("actuators-1.journal");
+    let out = replay(&["replay", actuators.to_str().unwrap()], &dir, true);
+    assert!(
+        out.contains("identical: every output replayed bit for bit"),
+        "{out}"
+    );
+    let line = out
+        .lines()
+        .find(|l| l.trim_start().starts_with("failsafe: recorded at record"))
+        .unwrap_or_else(|| panic!("no failsafe in the replay:\n{out}"));
+    let (rec, rep) = line.split_once(", replayed ").unwrap();
+    assert_eq!(rec.split("recorded ").nth(1), Some(rep), "{line}");
 }

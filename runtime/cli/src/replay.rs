@@ -1,20 +1,29 @@
 //! `valhil replay`: re-executes a journaled node's step logic on its recorded inputs and
-//! compares its outputs with the recorded ones, bit for bit. Only the control node is
-//! journaled so far.
+//! compares its outputs with the recorded ones, bit for bit. The control, actuators and
+//! sensors nodes are journaled; the plant, which stands in for the hardware, is not.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use valhil_core::journal::replay::{ReplayReport, journal_config, replay_control, with_set};
-use valhil_core::journal::{Journal, VALHIL_VERSION};
+use valhil_core::config::Config;
+use valhil_core::journal::replay::{
+    ReplayReport, journal_config, replay_actuators, replay_control, replay_sensors, with_set,
+};
+use valhil_core::journal::{
+    ActuatorsJournal, Journal, JournalHeader, NodeJournal, SensorsJournal, VALHIL_VERSION,
+};
+use valhil_core::nodes::NodeName;
 
 /// The options of `valhil replay`.
 #[derive(Args)]
 pub struct ReplayArgs {
-    /// Journals (`control-<incarnation>.journal`), or run folders holding them.
+    /// Journals (`<node>-<incarnation>.journal`), or run folders holding them.
     #[arg(required = true)]
     journals: Vec<PathBuf>,
+    /// Replay only the journals of this node (repeatable); default: every journal given.
+    #[arg(long = "node", value_name = "NAME")]
+    nodes: Vec<NodeName>,
     /// Replay with this config key changed (TOML value; repeatable), e.g.
     /// `--set control.val.roll.kp=7`. Open loop: the inputs stay as recorded.
     #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -63,6 +72,21 @@ fn render(r: &ReplayReport, changed: bool) -> String {
             d.record, d.tick_index, d.t_s, d.wake_ns, d.field, d.recorded, d.replayed
         );
     }
+    let at = |m: Option<(u64, u64)>| {
+        m.map_or("never".to_string(), |(rec, tick)| {
+            format!("at record {rec} (tick {tick})")
+        })
+    };
+    for m in &r.marks {
+        if m.recorded.is_some() || m.replayed.is_some() {
+            s += &format!(
+                "  {}: recorded {}, replayed {}\n",
+                m.what,
+                at(m.recorded),
+                at(m.replayed)
+            );
+        }
+    }
     if changed || r.first.is_some() {
         for f in &r.fields {
             s += &format!(
@@ -74,35 +98,93 @@ fn render(r: &ReplayReport, changed: bool) -> String {
     s
 }
 
+/// Opens a journal of records `R`, refusing another valhil's unless `any_version`.
+fn open<R: valhil_core::journal::Record>(
+    path: &std::path::Path,
+    a: &ReplayArgs,
+) -> Result<NodeJournal<R>> {
+    let j = NodeJournal::<R>::open_with(path, a.allow_incomplete)?;
+    anyhow::ensure!(
+        a.any_version || j.header.valhil_version == VALHIL_VERSION,
+        "{}: written by valhil {}, this is valhil {}: outputs may differ by design; --any-version replays it anyway",
+        path.display(),
+        j.header.valhil_version,
+        VALHIL_VERSION
+    );
+    Ok(j)
+}
+
+/// The journal's config with the `--set` changes.
+fn config_of<R>(j: &NodeJournal<R>, a: &ReplayArgs) -> Result<Config> {
+    let mut cfg = journal_config(j)?;
+    for kv in &a.set {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
+        cfg = with_set(&cfg, k.trim(), v.trim())?;
+    }
+    Ok(cfg)
+}
+
+/// Replays the journal `path` of whichever node wrote it: its header and the report.
+fn replay_one(path: &std::path::Path, a: &ReplayArgs) -> Result<(JournalHeader, ReplayReport)> {
+    let node = JournalHeader::read(path)?.node;
+    let ctx = || format!("replaying {}", path.display());
+    match NodeName::from_key(&node) {
+        Some(NodeName::Control) => {
+            let j: Journal = open(path, a)?;
+            let r = replay_control(&j, &config_of(&j, a)?).with_context(ctx)?;
+            Ok((j.header, r))
+        }
+        Some(NodeName::Actuators) => {
+            let j: ActuatorsJournal = open(path, a)?;
+            let r = replay_actuators(&j, &config_of(&j, a)?).with_context(ctx)?;
+            Ok((j.header, r))
+        }
+        Some(NodeName::Sensors) => {
+            let j: SensorsJournal = open(path, a)?;
+            let r = replay_sensors(&j, &config_of(&j, a)?).with_context(ctx)?;
+            Ok((j.header, r))
+        }
+        _ => anyhow::bail!(
+            "{}: a journal of the `{node}` node, which valhil does not replay (control, actuators and sensors journals are)",
+            path.display()
+        ),
+    }
+}
+
 /// `valhil replay`: replays each journal; an error when any output differs.
 pub fn replay(a: ReplayArgs) -> Result<()> {
-    let files = expand(&a.journals)?;
+    let mut files = expand(&a.journals)?;
+    if !a.nodes.is_empty() {
+        files.retain(|p| {
+            JournalHeader::read(p).map_or(true, |h| a.nodes.iter().any(|n| n.name() == h.node))
+        });
+        anyhow::ensure!(
+            !files.is_empty(),
+            "no journal of the {} node among {}",
+            a.nodes
+                .iter()
+                .map(|n| n.name())
+                .collect::<Vec<_>>()
+                .join(", "),
+            a.journals
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+    }
     let mut differing = 0usize;
     for path in &files {
-        let j = Journal::open_with(path, a.allow_incomplete)?;
-        anyhow::ensure!(
-            a.any_version || j.header.valhil_version == VALHIL_VERSION,
-            "{}: written by valhil {}, this is valhil {}: outputs may differ by design; --any-version replays it anyway",
-            path.display(),
-            j.header.valhil_version,
-            VALHIL_VERSION
-        );
-        let mut cfg = journal_config(&j)?;
-        for kv in &a.set {
-            let (k, v) = kv
-                .split_once('=')
-                .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
-            cfg = with_set(&cfg, k.trim(), v.trim())?;
-        }
-        let r =
-            replay_control(&j, &cfg).with_context(|| format!("replaying {}", path.display()))?;
+        let (header, r) = replay_one(path, &a)?;
         println!(
             "{} ({} node, incarnation {}, valhil {}{}):",
             path.display(),
-            j.header.node,
-            j.header.incarnation,
-            j.header.valhil_version,
-            if j.header.is_complete() {
+            header.node,
+            header.incarnation,
+            header.valhil_version,
+            if header.is_complete() {
                 ""
             } else {
                 ", incomplete"

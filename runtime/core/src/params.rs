@@ -22,9 +22,9 @@
 //! forwards it on the `params` stream; the node the key belongs to ([`node_of`]) applies it at
 //! its next tick boundary and reports an event with the old and the new value (the others
 //! ignore it). The control node applies gains bumplessly
-//! ([`valhil_controllers::cascade::FlightController::retune`]) and journals every change with
-//! the tick's inputs (so `valhil replay` re-applies it at the same tick); the actuators' node
-//! is not journaled yet. A node started into the run later (a restart) applies the run's
+//! ([`valhil_controllers::cascade::FlightController::retune`]); the control and the actuators
+//! nodes journal every change with the tick's inputs, so `valhil replay` re-applies it at the
+//! same tick. A node started into the run later (a restart) applies the run's
 //! changes from `params.toml` before its first tick ([`crate::nodes::NodeContext::live_params`]).
 //!
 //! Not live: the waypoints, the rates, the airframe and everything else a node sizes itself

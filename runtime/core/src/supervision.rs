@@ -164,6 +164,11 @@ impl CommandGuard {
         Ok(Self::new(env_u64(COMMAND_SECRET_ENV)?))
     }
 
+    /// The secret commands are checked under (journaled, so that a replay checks them alike).
+    pub fn secret(&self) -> Option<u64> {
+        self.secret
+    }
+
     /// Whether commands are checked at all.
     pub fn checks(&self) -> bool {
         self.secret.is_some()

@@ -4,10 +4,13 @@
 //! stores each field in declaration order, little-endian, without padding: every bit of every
 //! field, and nothing else. [`Fields::visit`] names each scalar for the replay's comparison.
 
+use valhil_drivers::can::{CanFrame, TimestampedFrame};
+
 use crate::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, EscHealth, ParamChange, SetpointSample, StateEstimate,
-    TicHealth,
+    ActuatorCommand, ActuatorFeedback, EscHealth, OperatorCommand, ParamChange, SetpointSample,
+    StateEstimate, TicHealth,
 };
+use crate::nodes::actuators::tic::TicSnapshot;
 use crate::rtloop::Tick;
 
 /// One scalar of a sample, as the comparison sees it.
@@ -118,6 +121,98 @@ impl Fields for i32 {
     fn visit(&self, name: &str, f: &mut dyn FnMut(&str, Scalar)) {
         f(name, Scalar::Int(u64::from(*self as u32)));
     }
+}
+
+impl Fields for bool {
+    const SIZE: usize = 1;
+    fn put(&self, out: &mut Vec<u8>) {
+        out.push(u8::from(*self));
+    }
+    /// `None` for any byte but 0 or 1.
+    fn get(r: &mut Reader<'_>) -> Option<Self> {
+        match r.take(1)?[0] {
+            0 => Some(false),
+            1 => Some(true),
+            _ => None,
+        }
+    }
+    fn visit(&self, name: &str, f: &mut dyn FnMut(&str, Scalar)) {
+        f(name, Scalar::Int(u64::from(*self)));
+    }
+}
+
+/// A CAN frame: its 29-bit id, its length and its 8 data bytes (unused ones zero), the data
+/// compared as one little-endian integer.
+impl Fields for CanFrame {
+    const SIZE: usize = 4 + 1 + 8;
+    fn put(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.id().to_le_bytes());
+        out.push(self.len() as u8);
+        let mut d = [0u8; 8];
+        d[..self.len()].copy_from_slice(self.data());
+        out.extend_from_slice(&d);
+    }
+    /// `None` for an id or a length no frame can have.
+    fn get(r: &mut Reader<'_>) -> Option<Self> {
+        let id = u32::get(r)?;
+        let len = usize::from(u8::get(r)?);
+        let d = r.take(8)?;
+        CanFrame::new(id, d.get(..len)?).ok()
+    }
+    fn visit(&self, name: &str, f: &mut dyn FnMut(&str, Scalar)) {
+        let mut d = [0u8; 8];
+        d[..self.len()].copy_from_slice(self.data());
+        f(&format!("{name}.id"), Scalar::Int(u64::from(self.id())));
+        f(&format!("{name}.len"), Scalar::Int(self.len() as u64));
+        f(&format!("{name}.data"), Scalar::Int(u64::from_le_bytes(d)));
+    }
+}
+
+impl Fields for TimestampedFrame {
+    const SIZE: usize = CanFrame::SIZE + 8;
+    fn put(&self, out: &mut Vec<u8>) {
+        self.frame.put(out);
+        self.timestamp_ns.put(out);
+    }
+    fn get(r: &mut Reader<'_>) -> Option<Self> {
+        Some(Self {
+            frame: CanFrame::get(r)?,
+            timestamp_ns: u64::get(r)?,
+        })
+    }
+    fn visit(&self, name: &str, f: &mut dyn FnMut(&str, Scalar)) {
+        self.frame.visit(name, f);
+        f(
+            &format!("{name}.timestamp_ns"),
+            Scalar::Int(self.timestamp_ns),
+        );
+    }
+}
+
+/// Appends `v` as a count (u32) and its items.
+pub fn put_vec<T: Fields>(v: &[T], out: &mut Vec<u8>) {
+    out.extend_from_slice(&(v.len().min(u32::MAX as usize) as u32).to_le_bytes());
+    for x in v.iter().take(u32::MAX as usize) {
+        x.put(out);
+    }
+}
+
+/// Reads what [`put_vec`] wrote; the message names `what` and says what is wrong. A count
+/// that the bytes left cannot hold is refused before anything is allocated.
+pub fn get_vec<T: Fields>(r: &mut Reader<'_>, what: &str) -> Result<Vec<T>, String> {
+    let at = r.position();
+    let n =
+        u32::get(r).ok_or_else(|| format!("{what}: the record ends before its count"))? as usize;
+    if n.saturating_mul(T::SIZE) > r.remaining() {
+        return Err(format!(
+            "{what}: count {n} at payload offset {at} needs {} bytes, {} are left",
+            n.saturating_mul(T::SIZE),
+            r.remaining()
+        ));
+    }
+    (0..n)
+        .map(|i| T::get(r).ok_or_else(|| format!("{what}[{i}] does not decode")))
+        .collect()
 }
 
 impl Fields for f64 {
@@ -250,6 +345,19 @@ struct_fields!(ParamChange {
     len: u8,
     key: [u8; crate::params::PARAM_KEY_LEN],
 });
+struct_fields!(OperatorCommand {
+    timestamp_ns: u64,
+    sequence: u64,
+    command: u8,
+});
+struct_fields!(TicSnapshot {
+    targets_m: [f64; 4],
+    measured_m: [f64; 4],
+    operation_state: [u8; 4],
+    error_bits: [u32; 4],
+    failures: [u32; 4],
+    faulted: [bool; 4],
+});
 struct_fields!(SetpointSample {
     timestamp_ns: u64,
     sequence: u64,
@@ -279,6 +387,8 @@ mod tests {
         check::<ActuatorCommand>(1);
         check::<SetpointSample>(1);
         check::<ParamChange>(1);
+        check::<OperatorCommand>(1);
+        check::<TicSnapshot>(1);
         assert_eq!(StateEstimate::SIZE, std::mem::size_of::<StateEstimate>());
     }
 

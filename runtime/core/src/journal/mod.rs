@@ -1,7 +1,8 @@
 //! Journals of a node's ticks, for deterministic replay (`valhil replay`).
 //!
-//! Only the control node is journaled so far; the plant, sensors and actuators nodes are
-//! not. A journal is one file per node incarnation, compact binary, little-endian:
+//! The control, actuators and sensors nodes are journaled; the plant node, which stands in for
+//! the hardware, is not. A journal is one file per node incarnation
+//! (`<node>-<incarnation>.journal` in the run folder), compact binary, little-endian:
 //!
 //! | bytes | field |
 //! |---|---|
@@ -12,6 +13,9 @@
 //! | 8 | records written |
 //! | 8 | records dropped on overflow |
 //! | 8 | incarnation of the node |
+//! | 8 | the node's start time (`CLOCK_MONOTONIC` ns; 0 until the journal is closed) |
+//! | 8 | the last record's tick (its `wake_ns`; 0 until the journal is closed) |
+//! | 1 + 8 | the actuators' command secret: a presence byte, then the secret (since version 4) |
 //! | 2 + n | valhil version (UTF-8) |
 //! | 2 + n | node name |
 //! | 4 + n | the resolved config as TOML text |
@@ -26,19 +30,26 @@
 //! | bytes | field |
 //! |---|---|
 //! | 4 | payload length n |
-//! | n | payload (for the control node: [`ControlRecord`]) |
+//! | n | payload: a [`ControlRecord`], an [`ActuatorsRecord`] or a [`SensorsRecord`] |
 //! | 4 | CRC-32 of the length and the payload |
 //!
 //! A control record's payload is the [`Tick`] (7 × u64: index, seq, deadline (scheduled)
 //! and wake (actual) time, skipped, period, start), then the `state` input (a presence byte,
 //! 0 or 1, then the sample when present), the `feedback` input (likewise), the `param` input (a
 //! live parameter change, likewise; since format version 3) and the output (a presence byte,
-//! then the command and the setpoint). Samples are stored field by field in
+//! then the command and the setpoint). The actuators' and the sensors' records add what their
+//! devices gave them during the tick ([`DeviceTape`]: the CAN frames received, the Tic boards'
+//! snapshot) and what they sent ([`records`]). Samples are stored field by field in
 //! declaration order without padding ([`codec`]), so a record holds every bit of every field.
 //!
-//! Recording never blocks the loop: [`JournalWriter::push`] copies the record into a
-//! preallocated lock-free ring ([`crossbeam::queue::ArrayQueue`]) and a writer thread encodes
-//! and writes it; when the ring is full the record is dropped and counted.
+//! Recording never blocks the loop: [`JournalWriter::push`] encodes the record into one of a
+//! pool of preallocated buffers and hands it to a writer thread over a lock-free queue
+//! ([`crossbeam::queue::ArrayQueue`]), which frames and writes it and gives the buffer back;
+//! when no buffer is free the record is dropped and counted.
+//!
+//! The actuators' command secret is in the header because their replay checks the same
+//! commands the same way. It is per run, and a process of the same user could read it from the
+//! supervisor's environment anyway; it protects nothing once the run has ended.
 //!
 //! ```
 //! use valhil_core::config::Config;
@@ -64,7 +75,10 @@
 
 pub mod codec;
 pub mod crc;
+pub mod records;
 pub mod replay;
+
+pub use records::{ActuatorsRecord, DeviceTape, SensorsRecord};
 
 use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
@@ -80,6 +94,7 @@ use crate::config::Config;
 use crate::ipc::samples::{
     ActuatorCommand, ActuatorFeedback, ParamChange, SetpointSample, StateEstimate,
 };
+use crate::nodes::NodeName;
 use crate::nodes::control::{ControlInput, ControlOutput};
 use crate::rtloop::Tick;
 use codec::{Fields, Reader};
@@ -87,24 +102,32 @@ use codec::{Fields, Reader};
 /// The journal's magic bytes.
 pub const MAGIC: [u8; 8] = *b"VALHILJ\0";
 /// The format version this valhil writes and reads.
-pub const FORMAT_VERSION: u16 = 3;
+pub const FORMAT_VERSION: u16 = 4;
 /// Header flag: the writer closed the journal.
 pub const FLAG_CLOSED: u16 = 1;
 /// Header flag: records were dropped because the ring was full.
 pub const FLAG_DROPPED: u16 = 2;
 /// The valhil version journals record.
 pub const VALHIL_VERSION: &str = env!("CARGO_PKG_VERSION");
-/// The largest record payload a reader accepts (bytes); a control record is under 700.
-pub const MAX_RECORD_BYTES: u32 = 64 * 1024;
-/// The ring of a control node's journal: 4 s of ticks at 1 kHz.
+/// The largest record payload a reader accepts (bytes); a control record is under 700, an
+/// actuators record about 1200 (more when many frames arrived in its tick).
+pub const MAX_RECORD_BYTES: u32 = 1024 * 1024;
+/// The ring of a journal: 4 s of ticks at 1 kHz.
 pub const DEFAULT_RING_RECORDS: usize = 4096;
+/// The capacity each of the ring's buffers is allocated with (bytes): a record that needs
+/// more grows its buffer once, on the loop thread.
+pub const DEFAULT_RECORD_BYTES: usize = 2048;
 
-/// The environment variable in which `valhil run` names the run folder to the control node,
-/// for its journal.
+/// The environment variable in which `valhil run` names the run folder to its nodes, for
+/// their journals.
 pub const RUN_DIR_ENV: &str = "VALHIL_RUN_DIR";
+/// The environment variable in which `valhil run` gives a node its incarnation (1, 2, ... per
+/// restart), for its journal's name.
+pub const INCARNATION_ENV: &str = "VALHIL_NODE_INCARNATION";
 
-/// The fixed part of the header: magic, version, flags, length, records, dropped, incarnation.
-const FIXED_HEADER: usize = 8 + 2 + 2 + 4 + 8 + 8 + 8;
+/// The fixed part of the header: magic, version, flags, length, records, dropped, incarnation,
+/// start, end, secret.
+const FIXED_HEADER: usize = 8 + 2 + 2 + 4 + 8 + 8 + 8 + 8 + 8 + 9;
 
 /// What can be wrong with a journal; each names the file.
 #[derive(Debug, thiserror::Error)]
@@ -174,6 +197,14 @@ pub struct JournalHeader {
     pub dropped: u64,
     /// The node's incarnation (1, 2, ... per restart; 0 when not started by `valhil run`).
     pub incarnation: u64,
+    /// When the node started (`CLOCK_MONOTONIC` ns, the time [`crate::nodes::Node::start`]
+    /// was given); 0 until the journal is closed, or when its writer never learnt it.
+    pub start_ns: u64,
+    /// The last record's tick time (`wake_ns`); 0 until the journal is closed.
+    pub end_ns: u64,
+    /// The secret of the actuators' command guard ([`crate::supervision::CommandGuard`]);
+    /// `None` for the other nodes, and for actuators not started by `valhil run`.
+    pub command_secret: Option<u64>,
     /// The valhil version that wrote it.
     pub valhil_version: String,
     /// The node's name (`control`).
@@ -191,10 +222,42 @@ impl JournalHeader {
             records: 0,
             dropped: 0,
             incarnation,
+            start_ns: 0,
+            end_ns: 0,
+            command_secret: None,
             valhil_version: VALHIL_VERSION.to_string(),
             node: node.to_string(),
             config_toml: toml::to_string_pretty(cfg)?,
         })
+    }
+
+    /// Reads the header of the journal `path` alone, not its records (to learn which node
+    /// wrote it, how many records it holds and over what time).
+    pub fn read(path: &Path) -> Result<Self, JournalError> {
+        use std::io::Read;
+        let io = |source| JournalError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut f = File::open(path).map_err(io)?;
+        let mut bytes = Vec::with_capacity(4096);
+        (&mut f).take(16).read_to_end(&mut bytes).map_err(io)?;
+        if bytes.len() == 16 {
+            let len = u32::from_le_bytes(bytes[12..16].try_into().unwrap_or_default());
+            // A length past the file is named by decode; read no more than a header can be.
+            let want = u64::from(len).min(u64::from(MAX_RECORD_BYTES) * 16);
+            (&mut f)
+                .take(want.saturating_sub(16))
+                .read_to_end(&mut bytes)
+                .map_err(io)?;
+        }
+        Self::decode(path, &bytes).map(|(h, _)| h)
+    }
+
+    /// The time the journal covers, from the node's start to its last record (s); 0 when
+    /// the writer never closed it.
+    pub fn span_s(&self) -> f64 {
+        self.end_ns.saturating_sub(self.start_ns) as f64 * 1e-9
     }
 
     /// Closed by its writer with no record dropped.
@@ -212,6 +275,10 @@ impl JournalHeader {
         out.extend_from_slice(&self.records.to_le_bytes());
         out.extend_from_slice(&self.dropped.to_le_bytes());
         out.extend_from_slice(&self.incarnation.to_le_bytes());
+        out.extend_from_slice(&self.start_ns.to_le_bytes());
+        out.extend_from_slice(&self.end_ns.to_le_bytes());
+        out.push(u8::from(self.command_secret.is_some()));
+        out.extend_from_slice(&self.command_secret.unwrap_or(0).to_le_bytes());
         for s in [&self.valhil_version, &self.node] {
             let b = &s.as_bytes()[..s.len().min(u16::MAX as usize)];
             out.extend_from_slice(&(b.len() as u16).to_le_bytes());
@@ -251,7 +318,12 @@ impl JournalHeader {
         let version = u16_at(8);
         let flags = u16_at(10);
         let len = u32::from_le_bytes(bytes[12..16].try_into().unwrap_or_default()) as usize;
-        if len < FIXED_HEADER + 14 || len > bytes.len() {
+        let fixed = if version >= 4 {
+            FIXED_HEADER
+        } else {
+            FIXED_HEADER - 25
+        };
+        if len < fixed + 14 || len > bytes.len() {
             return Err(bad(format!(
                 "header length {len} (bytes 12..16) is impossible for a file of {} bytes",
                 bytes.len()
@@ -271,6 +343,16 @@ impl JournalHeader {
         let records = u64::get(&mut r).ok_or_else(short)?;
         let dropped = u64::get(&mut r).ok_or_else(short)?;
         let incarnation = u64::get(&mut r).ok_or_else(short)?;
+        // Before version 4 the texts followed: read on to the writer's version to name it.
+        let (start_ns, end_ns, command_secret) = if version >= 4 {
+            let start_ns = u64::get(&mut r).ok_or_else(short)?;
+            let end_ns = u64::get(&mut r).ok_or_else(short)?;
+            let present = u8::get(&mut r).ok_or_else(short)?;
+            let secret = u64::get(&mut r).ok_or_else(short)?;
+            (start_ns, end_ns, (present != 0).then_some(secret))
+        } else {
+            (0, 0, None)
+        };
         let mut text = |wide: bool| -> Result<String, JournalError> {
             let n = if wide {
                 u32::get(&mut r).ok_or_else(short)? as usize
@@ -300,6 +382,9 @@ impl JournalHeader {
                 records,
                 dropped,
                 incarnation,
+                start_ns,
+                end_ns,
+                command_secret,
                 valhil_version,
                 node,
                 config_toml,
@@ -338,7 +423,8 @@ impl Default for ControlRecord {
     }
 }
 
-fn put_opt<T: Fields>(v: &Option<T>, out: &mut Vec<u8>) {
+/// Appends `v` as a presence byte (0 or 1) and, when present, the value.
+pub fn put_opt<T: Fields>(v: &Option<T>, out: &mut Vec<u8>) {
     match v {
         Some(s) => {
             out.push(1);
@@ -348,7 +434,8 @@ fn put_opt<T: Fields>(v: &Option<T>, out: &mut Vec<u8>) {
     }
 }
 
-fn get_opt<T: Fields>(r: &mut Reader<'_>, what: &str) -> Result<Option<T>, String> {
+/// Reads what [`put_opt`] wrote; the message names `what` and says what is wrong.
+pub fn get_opt<T: Fields>(r: &mut Reader<'_>, what: &str) -> Result<Option<T>, String> {
     let at = r.position();
     match r.take(1).map(|b| b[0]) {
         Some(0) => Ok(None),
@@ -359,6 +446,31 @@ fn get_opt<T: Fields>(r: &mut Reader<'_>, what: &str) -> Result<Option<T>, Strin
             "{what}: presence byte {b} at payload offset {at} (0 or 1 expected)"
         )),
         None => Err(format!("{what}: the record ends before it")),
+    }
+}
+
+/// A journal's record type: one tick of one node.
+pub trait Record: Sized {
+    /// The node whose ticks these are (the journal header's `node`).
+    const NODE: NodeName;
+    /// Appends the record's payload.
+    fn encode(&self, out: &mut Vec<u8>);
+    /// Decodes a payload; the message says what is wrong.
+    fn decode(payload: &[u8]) -> Result<Self, String>;
+    /// The record's tick.
+    fn tick(&self) -> &Tick;
+}
+
+impl Record for ControlRecord {
+    const NODE: NodeName = NodeName::Control;
+    fn encode(&self, out: &mut Vec<u8>) {
+        ControlRecord::encode(self, out);
+    }
+    fn decode(payload: &[u8]) -> Result<Self, String> {
+        ControlRecord::decode(payload)
+    }
+    fn tick(&self) -> &Tick {
+        &self.tick
     }
 }
 
@@ -413,12 +525,17 @@ impl ControlRecord {
 }
 
 /// Appends one framed record (length, payload, CRC) to `out`.
-pub fn frame_record(rec: &ControlRecord, out: &mut Vec<u8>) {
+pub fn frame_record<R: Record>(rec: &R, out: &mut Vec<u8>) {
+    let mut payload = Vec::new();
+    rec.encode(&mut payload);
+    frame_payload(&payload, out);
+}
+
+/// Appends one framed payload (length, payload, CRC) to `out`.
+fn frame_payload(payload: &[u8], out: &mut Vec<u8>) {
     let start = out.len();
-    out.extend_from_slice(&0u32.to_le_bytes());
-    rec.encode(out);
-    let n = (out.len() - start - 4) as u32;
-    out[start..start + 4].copy_from_slice(&n.to_le_bytes());
+    out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    out.extend_from_slice(payload);
     let crc = crc::crc32(&out[start..]);
     out.extend_from_slice(&crc.to_le_bytes());
 }
@@ -437,13 +554,20 @@ pub struct JournalStats {
 }
 
 struct Shared {
-    ring: ArrayQueue<ControlRecord>,
+    /// Encoded payloads for the writer thread, in tick order.
+    filled: ArrayQueue<Vec<u8>>,
+    /// Buffers the writer gave back, for the loop thread to encode into.
+    free: ArrayQueue<Vec<u8>>,
     dropped: AtomicU64,
+    start_ns: AtomicU64,
+    /// The newest record's tick time.
+    end_ns: AtomicU64,
     done: AtomicBool,
 }
 
-/// Writes a journal: the loop thread [`push`](Self::push)es records into a preallocated
-/// ring, a writer thread writes them. [`close`](Self::close) (or drop) finishes the file.
+/// Writes a journal: the loop thread [`push`](Self::push)es records into a pool of
+/// preallocated buffers, a writer thread writes them. [`close`](Self::close) (or drop)
+/// finishes the file. One writer serves any node's [`Record`]s.
 pub struct JournalWriter {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<Result<(File, u64), std::io::Error>>>,
@@ -456,11 +580,21 @@ const WRITER_IDLE: Duration = Duration::from_millis(5);
 
 impl JournalWriter {
     /// Creates `path` (truncating it), writes the header and starts the writer thread, with
-    /// a ring of `ring_records` records.
+    /// a ring of `ring_records` records of [`DEFAULT_RECORD_BYTES`] each.
     pub fn create(
+        path: &Path,
+        header: JournalHeader,
+        ring_records: usize,
+    ) -> Result<Self, JournalError> {
+        Self::create_sized(path, header, ring_records, DEFAULT_RECORD_BYTES)
+    }
+
+    /// Like [`create`](Self::create), with buffers of `record_bytes` each.
+    pub fn create_sized(
         path: &Path,
         mut header: JournalHeader,
         ring_records: usize,
+        record_bytes: usize,
     ) -> Result<Self, JournalError> {
         let io = |source| JournalError::Io {
             path: path.to_path_buf(),
@@ -471,9 +605,17 @@ impl JournalWriter {
         header.dropped = 0;
         let mut file = File::create(path).map_err(io)?;
         file.write_all(&header.encode()).map_err(io)?;
+        let n = ring_records.max(1);
+        let free = ArrayQueue::new(n);
+        for _ in 0..n {
+            let _ = free.push(Vec::with_capacity(record_bytes));
+        }
         let shared = Arc::new(Shared {
-            ring: ArrayQueue::new(ring_records.max(1)),
+            filled: ArrayQueue::new(n),
+            free,
             dropped: AtomicU64::new(0),
+            start_ns: AtomicU64::new(0),
+            end_ns: AtomicU64::new(0),
             done: AtomicBool::new(false),
         });
         let s = shared.clone();
@@ -494,12 +636,33 @@ impl JournalWriter {
         &self.path
     }
 
-    /// Copies `rec` into the ring (no allocation, no lock, no I/O); when the ring is full the
+    /// Encodes `rec` into a free buffer of the ring and queues it for the writer (no lock, no
+    /// I/O, no allocation unless the record outgrows its buffer); when no buffer is free the
     /// record is dropped and counted.
-    pub fn push(&self, rec: ControlRecord) {
-        if self.shared.ring.push(rec).is_err() {
+    pub fn push<R: Record>(&self, rec: R) {
+        self.push_with(rec.tick(), |out| rec.encode(out));
+    }
+
+    /// Like [`push`](Self::push), for the record of `tick` whose payload `encode` writes (a
+    /// node's ports encode from borrowed parts, without building the record).
+    pub fn push_with(&self, tick: &Tick, encode: impl FnOnce(&mut Vec<u8>)) {
+        self.shared.end_ns.store(tick.wake_ns, Ordering::Relaxed);
+        let Some(mut buf) = self.shared.free.pop() else {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+            return;
+        };
+        buf.clear();
+        encode(&mut buf);
+        if let Err(buf) = self.shared.filled.push(buf) {
+            // Cannot happen (as many slots as buffers); counted all the same.
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+            let _ = self.shared.free.push(buf);
         }
+    }
+
+    /// Records the node's start time (the time its `start` was given), for the header.
+    pub fn set_start_ns(&self, start_ns: u64) {
+        self.shared.start_ns.store(start_ns, Ordering::Relaxed);
     }
 
     /// Records dropped so far.
@@ -535,6 +698,8 @@ impl JournalWriter {
         let mut h = self.header.clone();
         h.records = records;
         h.dropped = dropped;
+        h.start_ns = self.shared.start_ns.load(Ordering::Relaxed);
+        h.end_ns = self.shared.end_ns.load(Ordering::Relaxed);
         h.flags = FLAG_CLOSED | if dropped > 0 { FLAG_DROPPED } else { 0 };
         file.seek(SeekFrom::Start(0)).map_err(io)?;
         file.write_all(&h.encode()).map_err(io)?;
@@ -566,9 +731,10 @@ fn write_records(file: File, s: &Shared) -> Result<(File, u64), std::io::Error> 
     loop {
         let finishing = s.done.load(Ordering::Acquire);
         let mut wrote = false;
-        while let Some(rec) = s.ring.pop() {
+        while let Some(payload) = s.filled.pop() {
             buf.clear();
-            frame_record(&rec, &mut buf);
+            frame_payload(&payload, &mut buf);
+            let _ = s.free.push(payload);
             w.write_all(&buf)?;
             records += 1;
             wrote = true;
@@ -586,18 +752,35 @@ fn write_records(file: File, s: &Shared) -> Result<(File, u64), std::io::Error> 
     Ok((file, records))
 }
 
-/// A journal read back and checked.
+/// A journal read back and checked, of any node's [`Record`]s.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Journal {
+pub struct NodeJournal<R> {
     /// The file.
     pub path: PathBuf,
     /// Its header.
     pub header: JournalHeader,
     /// Its records, in order.
-    pub records: Vec<ControlRecord>,
+    pub records: Vec<R>,
 }
 
-impl Journal {
+/// A control node's journal.
+pub type Journal = NodeJournal<ControlRecord>;
+/// An actuators node's journal.
+pub type ActuatorsJournal = NodeJournal<ActuatorsRecord>;
+/// A sensors node's journal.
+pub type SensorsJournal = NodeJournal<SensorsRecord>;
+
+impl<R: Record> NodeJournal<R> {
+    /// When the node started: the header's `start_ns`, or, when the writer never closed the
+    /// journal, the first tick's loop start.
+    pub fn start_ns(&self) -> u64 {
+        if self.header.start_ns != 0 {
+            self.header.start_ns
+        } else {
+            self.records.first().map_or(0, |r| r.tick().start_ns)
+        }
+    }
+
     /// Reads and checks `path`: refuses an incomplete journal (see [`Journal::parse`]).
     pub fn open(path: &Path) -> Result<Self, JournalError> {
         Self::open_with(path, false)
@@ -635,12 +818,13 @@ impl Journal {
                 )));
             }
         }
-        if header.node != "control" {
+        if header.node != R::NODE.name() {
             return Err(JournalError::BadHeader {
                 path: path.to_path_buf(),
                 what: format!(
-                    "a journal of the `{}` node; only the control node's journals can be read so far",
-                    header.node
+                    "a journal of the `{}` node, read as one of the `{}` node",
+                    header.node,
+                    R::NODE.name()
                 ),
             });
         }
@@ -690,7 +874,7 @@ impl Journal {
                     "CRC mismatch: stored {stored:#010x}, computed {computed:#010x}"
                 )));
             }
-            let rec = ControlRecord::decode(&rest[4..total - 4]).map_err(bad)?;
+            let rec = R::decode(&rest[4..total - 4]).map_err(bad)?;
             records.push(rec);
             off += total;
         }

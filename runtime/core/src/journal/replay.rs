@@ -1,17 +1,30 @@
-//! Replays a control node's journal: rebuilds the node from the journaled config (optionally
+//! Replays a node's journal: rebuilds the node from the journaled config (optionally
 //! changed), feeds it each tick's recorded input and compares each output with the recorded
 //! one, bit for bit. The replay is open loop: the inputs stay as recorded whatever the
 //! replayed node commands.
+//!
+//! The actuators and the sensors are built on test doubles of their devices ([`ReplayBus`],
+//! [`ReplayTics`]) that give the node, tick by tick, what its devices gave it when it was
+//! recorded (the frames received and their stamps, the bus's send time, the Tic boards'
+//! snapshot) and keep what it sends, which is compared with the recorded frames and targets.
 
-use std::collections::BTreeMap;
+use std::cell::RefCell;
+use std::collections::{HashMap, VecDeque};
+use std::rc::Rc;
+use std::time::Duration;
 
 use anyhow::{Context, Result};
+use valhil_drivers::can::{BusStats, CanBus, CanError, CanFrame, TimestampedFrame};
 
 use super::codec::{Fields, Scalar};
-use super::{ControlRecord, Journal};
+use super::{ActuatorsJournal, ControlRecord, DeviceTape, Journal, NodeJournal, SensorsJournal};
 use crate::config::Config;
 use crate::nodes::Node;
+use crate::nodes::actuators::tic::{TicLink, TicSnapshot};
+use crate::nodes::actuators::{ActuatorsDevices, ActuatorsNode};
 use crate::nodes::control::{ControlIdentity, ControlNode, ControlOutput};
+use crate::nodes::sensors::SensorsNode;
+use crate::supervision::CommandGuard;
 
 /// The first output that differs.
 #[derive(Debug, Clone, PartialEq)]
@@ -61,6 +74,41 @@ pub struct ReplayReport {
     pub first: Option<Divergence>,
     /// Per field that differs anywhere, in field order.
     pub fields: Vec<FieldDifference>,
+    /// Where the node's safety-relevant outputs first came on, as recorded and as replayed
+    /// (the actuators: `armed`, `failsafe`); empty for the other nodes.
+    pub marks: Vec<Mark>,
+}
+
+/// The first tick at which an output came on (say the actuators' `failsafe`), as recorded and
+/// as replayed: `(record, tick index)`, `None` when it never did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Mark {
+    /// What came on (`armed`, `failsafe`).
+    pub what: &'static str,
+    /// In the recording.
+    pub recorded: Option<(u64, u64)>,
+    /// In the replay.
+    pub replayed: Option<(u64, u64)>,
+}
+
+impl Mark {
+    fn new(what: &'static str) -> Self {
+        Self {
+            what,
+            recorded: None,
+            replayed: None,
+        }
+    }
+
+    fn see(&mut self, i: usize, tick: &crate::rtloop::Tick, recorded: bool, replayed: bool) {
+        let at = Some((i as u64, tick.index));
+        if recorded && self.recorded.is_none() {
+            self.recorded = at;
+        }
+        if replayed && self.replayed.is_none() {
+            self.replayed = at;
+        }
+    }
 }
 
 impl ReplayReport {
@@ -71,7 +119,7 @@ impl ReplayReport {
 }
 
 /// The config a journal was recorded with.
-pub fn journal_config(j: &Journal) -> Result<Config> {
+pub fn journal_config<R>(j: &NodeJournal<R>) -> Result<Config> {
     Config::from_toml_str(
         &j.header.config_toml,
         &format!("the config in the header of {}", j.path.display()),
@@ -110,13 +158,146 @@ pub fn with_set(cfg: &Config, key: &str, value: &str) -> Result<Config> {
     Config::from_toml_str(&text, &format!("--set {key}={value}")).map_err(anyhow::Error::from)
 }
 
-fn scalars(o: &ControlOutput) -> Vec<(String, Scalar)> {
+/// The names and values of a list of output scalars.
+type Scalars = Vec<(String, Scalar)>;
+
+fn scalars(o: &ControlOutput) -> Scalars {
     let mut v = Vec::with_capacity(64);
     o.command
         .visit("command", &mut |n, s| v.push((n.to_string(), s)));
     o.setpoint
         .visit("setpoint", &mut |n, s| v.push((n.to_string(), s)));
     v
+}
+
+/// Per field: differing ticks, first record, sum of squares, max abs.
+#[derive(Default)]
+struct FieldStat {
+    differing: u64,
+    first: u64,
+    sum_sq: f64,
+    max_abs: f64,
+}
+
+/// Compares replayed outputs with recorded ones, tick by tick, into a [`ReplayReport`].
+struct Comparison {
+    report: ReplayReport,
+    t0: u64,
+    /// Fields in the order they were first seen, and where each one's statistics are.
+    order: Vec<(String, FieldStat)>,
+    index: HashMap<String, usize>,
+}
+
+impl Comparison {
+    fn new(t0: u64) -> Self {
+        Self {
+            report: ReplayReport {
+                ticks: 0,
+                identical: 0,
+                compared: 0,
+                first: None,
+                fields: Vec::new(),
+                marks: Vec::new(),
+            },
+            t0,
+            order: Vec::new(),
+            index: HashMap::new(),
+        }
+    }
+
+    fn diverge(&mut self, i: usize, tick: &crate::rtloop::Tick, field: &str, a: String, b: String) {
+        if self.report.first.is_none() {
+            self.report.first = Some(Divergence {
+                record: i as u64,
+                tick_index: tick.index,
+                wake_ns: tick.wake_ns,
+                t_s: tick.wake_ns.saturating_sub(self.t0) as f64 * 1e-9,
+                field: field.to_string(),
+                recorded: a,
+                replayed: b,
+            });
+        }
+    }
+
+    /// One tick: the recorded and the replayed outputs (`None`: nothing published).
+    fn tick(
+        &mut self,
+        i: usize,
+        tick: &crate::rtloop::Tick,
+        recorded: Option<&Scalars>,
+        replayed: Option<&Scalars>,
+    ) {
+        self.report.ticks += 1;
+        let (a, b) = match (recorded, replayed) {
+            (None, None) => {
+                self.report.identical += 1;
+                return;
+            }
+            (Some(_), None) => {
+                return self.diverge(i, tick, "output", "published".into(), "none".into());
+            }
+            (None, Some(_)) => {
+                return self.diverge(i, tick, "output", "none".into(), "published".into());
+            }
+            (Some(a), Some(b)) => (a, b),
+        };
+        self.report.compared += 1;
+        let mut same = a.len() == b.len();
+        let mut first_differing: Option<(String, String, String)> = None;
+        for ((name, x), (_, y)) in a.iter().zip(b.iter()) {
+            if x.bits() == y.bits() {
+                continue;
+            }
+            same = false;
+            if first_differing.is_none() {
+                first_differing = Some((name.clone(), x.to_string(), y.to_string()));
+            }
+            let k = *self.index.entry(name.clone()).or_insert_with(|| {
+                self.order.push((name.clone(), FieldStat::default()));
+                self.order.len() - 1
+            });
+            let e = &mut self.order[k].1;
+            if e.differing == 0 {
+                e.first = i as u64;
+            }
+            e.differing += 1;
+            let d = y.value() - x.value();
+            if d.is_finite() {
+                e.sum_sq += d * d;
+                e.max_abs = e.max_abs.max(d.abs());
+            } else {
+                e.max_abs = f64::INFINITY;
+            }
+        }
+        if a.len() != b.len() && first_differing.is_none() {
+            first_differing = Some((
+                "output fields".into(),
+                a.len().to_string(),
+                b.len().to_string(),
+            ));
+        }
+        match first_differing {
+            Some((f, x, y)) => self.diverge(i, tick, &f, x, y),
+            None if same => self.report.identical += 1,
+            None => {}
+        }
+    }
+
+    fn finish(mut self) -> ReplayReport {
+        let n = self.report.compared.max(1) as f64;
+        self.report.fields = self
+            .order
+            .into_iter()
+            .map(|(field, e)| FieldDifference {
+                field,
+                differing_ticks: e.differing,
+                first_record: e.first,
+                rms: (e.sum_sq / n).sqrt(),
+                max_abs: e.max_abs,
+            })
+            .collect();
+        self.report
+    }
 }
 
 /// Replays `j`'s records on a control node built from `cfg` with the journal's incarnation
@@ -135,18 +316,10 @@ pub fn replay_control(j: &Journal, cfg: &Config) -> Result<ReplayReport> {
     let mut node = ControlNode::new(cfg, identity).context("building the control node")?;
     let mut events = Vec::new();
     let t0 = j.records.first().map_or(0, |r| r.tick.wake_ns);
-    if let Some(r) = j.records.first() {
-        node.start(r.tick.start_ns, &mut events)?;
+    if !j.records.is_empty() {
+        node.start(j.start_ns(), &mut events)?;
     }
-    let mut report = ReplayReport {
-        ticks: 0,
-        identical: 0,
-        compared: 0,
-        first: None,
-        fields: Vec::new(),
-    };
-    // field -> (differing ticks, first record, sum of squares, max abs)
-    let mut stats: BTreeMap<usize, (String, u64, u64, f64, f64)> = BTreeMap::new();
+    let mut cmp = Comparison::new(t0);
     for (i, rec) in j.records.iter().enumerate() {
         let ControlRecord {
             tick,
@@ -156,67 +329,171 @@ pub fn replay_control(j: &Journal, cfg: &Config) -> Result<ReplayReport> {
         let replayed = node
             .tick(tick, *input, &mut events)
             .with_context(|| format!("replaying record {i} (tick {})", tick.index))?;
-        report.ticks += 1;
-        let mut diverge = |field: String, recorded: String, replayed: String| {
-            if report.first.is_none() {
-                report.first = Some(Divergence {
-                    record: i as u64,
-                    tick_index: tick.index,
-                    wake_ns: tick.wake_ns,
-                    t_s: tick.wake_ns.saturating_sub(t0) as f64 * 1e-9,
-                    field,
-                    recorded,
-                    replayed,
-                });
-            }
-        };
-        match (output, replayed) {
-            (None, None) => report.identical += 1,
-            (Some(_), None) => diverge("output".into(), "published".into(), "none".into()),
-            (None, Some(_)) => diverge("output".into(), "none".into(), "published".into()),
-            (Some(a), Some(b)) => {
-                report.compared += 1;
-                let (sa, sb) = (scalars(a), scalars(&b));
-                let mut same = true;
-                for (k, ((name, x), (_, y))) in sa.iter().zip(sb.iter()).enumerate() {
-                    let d = y.value() - x.value();
-                    let e = stats.entry(k).or_insert((name.clone(), 0, 0, 0.0, 0.0));
-                    if x.bits() != y.bits() {
-                        if same {
-                            diverge(name.clone(), x.to_string(), y.to_string());
-                        }
-                        same = false;
-                        if e.1 == 0 {
-                            e.2 = i as u64;
-                        }
-                        e.1 += 1;
-                        if d.is_finite() {
-                            e.3 += d * d;
-                            e.4 = e.4.max(d.abs());
-                        } else {
-                            e.4 = f64::INFINITY;
-                        }
-                    }
-                }
-                if same {
-                    report.identical += 1;
-                }
-            }
-        }
+        cmp.tick(
+            i,
+            tick,
+            output.as_ref().map(scalars).as_ref(),
+            replayed.as_ref().map(scalars).as_ref(),
+        );
     }
-    let n = report.compared.max(1) as f64;
-    report.fields = stats
-        .into_values()
-        .filter(|e| e.1 > 0)
-        .map(
-            |(field, differing_ticks, first_record, ss, max_abs)| FieldDifference {
-                field,
-                differing_ticks,
-                first_record,
-                rms: (ss / n).sqrt(),
-                max_abs,
-            },
-        )
-        .collect();
-    Ok(report)
+    Ok(cmp.finish())
+}
+
+/// What the replay's device doubles give the node in the current tick, and what it gave them.
+#[derive(Debug, Default)]
+pub struct ReplayIo {
+    /// Frames still to be received, in order.
+    pub rx: VecDeque<TimestampedFrame>,
+    /// The bus's send time (as recorded).
+    pub last_send_ns: Option<u64>,
+    /// The Tic boards' snapshot (as recorded).
+    pub tics: TicSnapshot,
+    /// Frames the node sent.
+    pub tx: Vec<CanFrame>,
+    /// The arm targets the node set (m).
+    pub tic_targets_m: Option<[f64; 4]>,
+}
+
+impl ReplayIo {
+    /// Loads a recorded tick's device inputs (its frames from `frames`) and forgets what the
+    /// node sent before.
+    fn load(&mut self, tape: &DeviceTape, frames: &[TimestampedFrame]) {
+        self.rx.clear();
+        self.rx.extend(frames.iter().copied());
+        self.last_send_ns = tape.last_send_ns;
+        self.tics = tape.tics.unwrap_or_default();
+        self.tx.clear();
+        self.tic_targets_m = None;
+    }
+
+    /// What the node gave its devices, as a tape's outputs.
+    fn outputs(&self) -> DeviceTape {
+        let mut t = DeviceTape::default();
+        t.tx.clone_from(&self.tx);
+        t.tic_targets_m = self.tic_targets_m;
+        t
+    }
+}
+
+/// The replay's bus: receives the recorded frames of the tick, keeps what is sent.
+pub struct ReplayBus(pub Rc<RefCell<ReplayIo>>);
+
+impl CanBus for ReplayBus {
+    fn send(&mut self, frame: &CanFrame) -> Result<(), CanError> {
+        self.0.borrow_mut().tx.push(*frame);
+        Ok(())
+    }
+    fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
+        Ok(self.0.borrow_mut().rx.pop_front())
+    }
+    fn wait_readable(&mut self, _: Duration) -> Result<(), CanError> {
+        Ok(())
+    }
+    /// Never waits: the next recorded frame, or none.
+    fn recv_timestamped(&mut self, _: Duration) -> Result<Option<TimestampedFrame>, CanError> {
+        self.try_recv_timestamped()
+    }
+    fn stats(&self) -> BusStats {
+        BusStats::default()
+    }
+    fn name(&self) -> &str {
+        "replay"
+    }
+    fn last_send_ns(&self) -> Option<u64> {
+        self.0.borrow().last_send_ns
+    }
+}
+
+/// The replay's Tic boards: report the recorded snapshot, keep the targets set.
+pub struct ReplayTics(pub Rc<RefCell<ReplayIo>>);
+
+impl TicLink for ReplayTics {
+    fn snapshot(&self) -> TicSnapshot {
+        self.0.borrow().tics
+    }
+    fn set_targets_m(&mut self, targets_m: [f64; 4]) {
+        self.0.borrow_mut().tic_targets_m = Some(targets_m);
+    }
+}
+
+fn tape_outputs(tape: &DeviceTape, v: &mut Scalars) {
+    tape.visit_outputs(&mut |n, s| v.push((n.to_string(), s)));
+}
+
+/// Replays `j`'s records on an actuators node built from `cfg` on [`ReplayBus`] and
+/// [`ReplayTics`], with the journaled command secret: compares the feedback, the frames sent
+/// and the arm targets.
+pub fn replay_actuators(j: &ActuatorsJournal, cfg: &Config) -> Result<ReplayReport> {
+    let io = Rc::new(RefCell::new(ReplayIo::default()));
+    let devices = ActuatorsDevices {
+        bus: ReplayBus(io.clone()),
+        tics: ReplayTics(io.clone()),
+        guard: CommandGuard::new(j.header.command_secret),
+    };
+    let mut node = ActuatorsNode::new(cfg, devices).context("building the actuators node")?;
+    let mut events = Vec::new();
+    if !j.records.is_empty() {
+        node.start(j.start_ns(), &mut events)?;
+    }
+    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns));
+    let (mut armed, mut failsafe) = (Mark::new("armed"), Mark::new("failsafe"));
+    for (i, rec) in j.records.iter().enumerate() {
+        io.borrow_mut().load(&rec.tape, &rec.tape.rx);
+        let out = node
+            .tick(&rec.tick, rec.input.clone(), &mut events)
+            .with_context(|| format!("replaying record {i} (tick {})", rec.tick.index))?;
+        let mut a = Vec::with_capacity(128);
+        rec.output
+            .visit("feedback", &mut |n, s| a.push((n.to_string(), s)));
+        tape_outputs(&rec.tape, &mut a);
+        let mut b = Vec::with_capacity(128);
+        out.visit("feedback", &mut |n, s| b.push((n.to_string(), s)));
+        tape_outputs(&io.borrow().outputs(), &mut b);
+        cmp.tick(i, &rec.tick, Some(&a), Some(&b));
+        armed.see(i, &rec.tick, rec.output.armed != 0, out.armed != 0);
+        failsafe.see(i, &rec.tick, rec.output.failsafe != 0, out.failsafe != 0);
+    }
+    let mut r = cmp.finish();
+    r.marks = vec![armed, failsafe];
+    Ok(r)
+}
+
+/// Replays `j`'s records on a sensors node built from `cfg` on a [`ReplayBus`]: the frames a
+/// triggered loop read while it waited are handed to its wait first, then the tick's to the
+/// tick; compares the state estimate and the frames sent.
+pub fn replay_sensors(j: &SensorsJournal, cfg: &Config) -> Result<ReplayReport> {
+    let io = Rc::new(RefCell::new(ReplayIo::default()));
+    let mut node =
+        SensorsNode::new(cfg, ReplayBus(io.clone())).context("building the sensors node")?;
+    let mut events = Vec::new();
+    if !j.records.is_empty() {
+        node.start(j.start_ns(), &mut events)?;
+    }
+    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns));
+    let state = |s: &crate::ipc::samples::StateEstimate, tape: &DeviceTape| {
+        let mut v = Vec::with_capacity(32);
+        s.visit("state", &mut |n, x| v.push((n.to_string(), x)));
+        tape_outputs(tape, &mut v);
+        v
+    };
+    for (i, rec) in j.records.iter().enumerate() {
+        io.borrow_mut().load(&rec.tape, &rec.tape.wait_rx);
+        while !io.borrow().rx.is_empty() {
+            node.wait_for_ahrs(Duration::ZERO)?;
+        }
+        let sent_while_waiting = std::mem::take(&mut io.borrow_mut().tx);
+        io.borrow_mut().load(&rec.tape, &rec.tape.rx);
+        io.borrow_mut().tx = sent_while_waiting;
+        let out = node
+            .tick(&rec.tick, (), &mut events)
+            .with_context(|| format!("replaying record {i} (tick {})", rec.tick.index))?;
+        let replayed_tape = io.borrow().outputs();
+        cmp.tick(
+            i,
+            &rec.tick,
+            rec.output.as_ref().map(|s| state(s, &rec.tape)).as_ref(),
+            out.as_ref().map(|s| state(s, &replayed_tape)).as_ref(),
+        );
+    }
+    Ok(cmp.finish())
 }

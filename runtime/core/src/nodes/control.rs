@@ -1,7 +1,7 @@
 //! The control node: the mission, the cascades and the mixer of the configured airframe, from
 //! the state estimate to the actuator command.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use nalgebra::Vector3;
 use valhil_controllers::cascade::{FlightController, Setpoint, StateEstimate as CtlState};
 use valhil_controllers::mission::Mission;
@@ -12,7 +12,7 @@ use crate::ipc::samples::{
     SetpointSample, StateEstimate,
 };
 use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream, StreamWaiter, StreamWaker};
-use crate::journal::{ControlRecord, JournalHeader, JournalWriter};
+use crate::journal::{ControlRecord, JournalWriter};
 use crate::nodes::{
     EventSink, Node, NodeContext, NodeName, Ports, STATE_STALE_NS, run_mass_kg, schedule_of,
 };
@@ -319,49 +319,16 @@ impl Ports<ControlNode> for ControlPorts {
         }
     }
 
-    fn close(&mut self, events: &mut dyn EventSink) {
-        let Some(j) = self.journal.take() else {
-            return;
-        };
-        match j.close() {
-            Ok(s) => events.event(
-                if s.dropped > 0 {
-                    EventLevel::Warn
-                } else {
-                    EventLevel::Info
-                },
-                EventCode::NodeStop,
-                &format!(
-                    "journal {}: {} ticks, {} bytes{}",
-                    s.path.display(),
-                    s.records,
-                    s.bytes,
-                    if s.dropped > 0 {
-                        format!(", {} dropped on overflow: incomplete", s.dropped)
-                    } else {
-                        String::new()
-                    }
-                ),
-            ),
-            Err(e) => events.event(
-                EventLevel::Error,
-                EventCode::NodeStop,
-                &format!("journal: {e}"),
-            ),
+    fn started(&mut self, now_ns: u64) {
+        if let Some(j) = &self.journal {
+            j.set_start_ns(now_ns);
         }
     }
-}
 
-/// Where the control node of incarnation `incarnation` journals: `control-<incarnation>.journal`
-/// in the run folder `valhil run` names in [`crate::journal::RUN_DIR_ENV`], else
-/// `runs/<stamp>-control-<incarnation>.journal`.
-pub fn journal_path(run_dir: Option<&std::path::Path>, incarnation: u64) -> std::path::PathBuf {
-    match run_dir {
-        Some(d) => d.join(format!("control-{incarnation}.journal")),
-        None => std::path::PathBuf::from("runs").join(format!(
-            "{}-control-{incarnation}.journal",
-            crate::supervisor::utc_stamp()
-        )),
+    fn close(&mut self, events: &mut dyn EventSink) {
+        if let Some(j) = self.journal.take() {
+            crate::nodes::close_journal(j, events);
+        }
     }
 }
 
@@ -371,26 +338,13 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ControlNode, ControlPorts)> {
     let (incarnation, token) = crate::supervision::control_identity_from_env()?;
     let (params, cfg) = ctx.live_params()?;
     let node = ControlNode::new(&cfg, ControlIdentity { incarnation, token })?;
-    let journal = if ctx.cfg.run.journal {
-        let dir = std::env::var_os(crate::journal::RUN_DIR_ENV).map(std::path::PathBuf::from);
-        let path = journal_path(dir.as_deref(), incarnation);
-        if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent).with_context(|| {
-                format!("creating {} (config key run.journal)", parent.display())
-            })?;
-        }
-        let header = JournalHeader::new(NodeName::Control.name(), incarnation, &cfg)?;
-        let w = JournalWriter::create(&path, header, crate::journal::DEFAULT_RING_RECORDS)
-            .context("config key run.journal")?;
-        ctx.event(
-            EventLevel::Info,
-            EventCode::NodeStart,
-            &format!("journaling the control node's ticks to {}", path.display()),
-        );
-        Some(w)
-    } else {
-        None
-    };
+    let journal = ctx.open_journal(
+        &cfg,
+        incarnation,
+        None,
+        crate::journal::DEFAULT_RING_RECORDS,
+        1024,
+    )?;
     let s = &ctx.services;
     let ports = ControlPorts {
         state: s.newest_subscriber::<StateEstimate>(Stream::State)?,

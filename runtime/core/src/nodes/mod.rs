@@ -26,6 +26,7 @@ pub mod actuators;
 pub mod control;
 pub mod plant;
 pub mod sensors;
+pub mod tape;
 
 use std::cell::RefCell;
 use std::ops::ControlFlow;
@@ -283,6 +284,11 @@ pub trait Ports<N: Node> {
     fn after_tick(&mut self, tick: &Tick, output: &N::Output) {
         let _ = (tick, output);
     }
+    /// Called once, right after [`Node::start`], with the time the node was given: where
+    /// ports journal it. Default: nothing.
+    fn started(&mut self, now_ns: u64) {
+        let _ = now_ns;
+    }
     /// Called once, after [`Node::stop`]: ports close what they opened (a journal) and report
     /// on `events`. Default: nothing.
     fn close(&mut self, events: &mut dyn EventSink) {
@@ -299,6 +305,74 @@ pub trait Ports<N: Node> {
             "the {} node cannot be triggered (config key run.schedule)",
             N::NAME.name()
         )
+    }
+}
+
+/// Where incarnation `incarnation` of `node` journals: `<node>-<incarnation>.journal` in the
+/// run folder `run_dir`, else `runs/<stamp>-<node>-<incarnation>.journal`.
+///
+/// ```
+/// use valhil_core::nodes::{NodeName, journal_path};
+/// let p = journal_path(Some(std::path::Path::new("runs/r")), NodeName::Actuators, 2);
+/// assert_eq!(p, std::path::Path::new("runs/r/actuators-2.journal"));
+/// ```
+pub fn journal_path(
+    run_dir: Option<&std::path::Path>,
+    node: NodeName,
+    incarnation: u64,
+) -> std::path::PathBuf {
+    let name = node.name();
+    match run_dir {
+        Some(d) => d.join(format!("{name}-{incarnation}.journal")),
+        None => std::path::PathBuf::from("runs").join(format!(
+            "{}-{name}-{incarnation}.journal",
+            crate::supervisor::utc_stamp()
+        )),
+    }
+}
+
+/// The incarnation `valhil run` gave this node process ([`crate::journal::INCARNATION_ENV`]);
+/// 0 when it was not started by `valhil run`.
+pub fn incarnation_from_env() -> Result<u64> {
+    match std::env::var(crate::journal::INCARNATION_ENV) {
+        Ok(v) => v.parse().with_context(|| {
+            format!(
+                "{}={v}: not an incarnation number",
+                crate::journal::INCARNATION_ENV
+            )
+        }),
+        Err(_) => Ok(0),
+    }
+}
+
+/// Closes a node's journal and reports, on `events`, its ticks and size, or why it could not
+/// be closed (what [`Ports::close`] does for a journaling node).
+pub fn close_journal(j: crate::journal::JournalWriter, events: &mut dyn EventSink) {
+    match j.close() {
+        Ok(s) => events.event(
+            if s.dropped > 0 {
+                EventLevel::Warn
+            } else {
+                EventLevel::Info
+            },
+            EventCode::NodeStop,
+            &format!(
+                "journal {}: {} ticks, {} bytes{}",
+                s.path.display(),
+                s.records,
+                s.bytes,
+                if s.dropped > 0 {
+                    format!(", {} dropped on overflow: incomplete", s.dropped)
+                } else {
+                    String::new()
+                }
+            ),
+        ),
+        Err(e) => events.event(
+            EventLevel::Error,
+            EventCode::NodeStop,
+            &format!("journal: {e}"),
+        ),
     }
 }
 
@@ -356,10 +430,13 @@ impl NodeContext {
         self.name
     }
 
-    /// Publishes an event (and prints it on stderr).
+    /// Publishes an event (and prints it on stderr, the whole line in one write, so that the
+    /// lines of the run's nodes, which share the supervisor's stderr, never interleave).
     pub fn event(&mut self, level: EventLevel, code: EventCode, message: &str) {
+        use std::io::Write;
         let id = self.name.id();
-        eprintln!("[{id}] {level:?}: {message}");
+        let line = format!("[{id}] {level:?}: {message}\n");
+        let _ = std::io::stderr().lock().write_all(line.as_bytes());
         let _ = self
             .events
             .publish_stamped(Event::new(level, code, id, message));
@@ -405,6 +482,46 @@ impl NodeContext {
             );
         }
         Ok((params, cfg))
+    }
+
+    /// With `run.journal`, creates this node's journal of incarnation `incarnation`
+    /// ([`journal_path`], in the run folder `valhil run` names in
+    /// [`crate::journal::RUN_DIR_ENV`]) with `cfg` (the config the node runs) and the
+    /// actuators' `command_secret` in its header, and reports it; `None` without
+    /// `run.journal`.
+    pub fn open_journal(
+        &mut self,
+        cfg: &Config,
+        incarnation: u64,
+        command_secret: Option<u64>,
+        ring_records: usize,
+        record_bytes: usize,
+    ) -> Result<Option<crate::journal::JournalWriter>> {
+        if !self.cfg.run.journal {
+            return Ok(None);
+        }
+        let dir = std::env::var_os(crate::journal::RUN_DIR_ENV).map(std::path::PathBuf::from);
+        let path = journal_path(dir.as_deref(), self.name, incarnation);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).with_context(|| {
+                format!("creating {} (config key run.journal)", parent.display())
+            })?;
+        }
+        let mut header = crate::journal::JournalHeader::new(self.name.name(), incarnation, cfg)?;
+        header.command_secret = command_secret;
+        let w =
+            crate::journal::JournalWriter::create_sized(&path, header, ring_records, record_bytes)
+                .context("config key run.journal")?;
+        self.event(
+            EventLevel::Info,
+            EventCode::NodeStart,
+            &format!(
+                "journaling the {} node's ticks to {}",
+                self.name.name(),
+                path.display()
+            ),
+        );
+        Ok(Some(w))
     }
 
     /// A publisher of this node's loop health.
@@ -559,7 +676,9 @@ fn drive_timer<N: Node, P: Ports<N>>(
 ) -> Result<()> {
     let mut lp = ctx.fixed_loop(ctx.cfg.run.rates.hz(N::NAME))?;
     let mut hp = ctx.health_publisher()?;
-    node.start(samples::now_ns(), ctx)?;
+    let t0 = samples::now_ns();
+    node.start(t0, ctx)?;
+    ports.started(t0);
     let mut error: Option<anyhow::Error> = None;
     let looped = lp.run_with_health(
         |tick| step(ctx, node, ports, tick, &mut error),
@@ -608,7 +727,9 @@ fn drive_triggered<N: Node, P: Ports<N>>(
 ) -> Result<()> {
     let mut lp = ctx.triggered_loop()?;
     let mut hp = ctx.health_publisher()?;
-    node.start(samples::now_ns(), ctx)?;
+    let t0 = samples::now_ns();
+    node.start(t0, ctx)?;
+    ports.started(t0);
     // The wait and the tick both reach the node and its ports, one after the other.
     let shared = RefCell::new((node, ports, None::<anyhow::Error>));
     let looped = lp.run_with_health(

@@ -17,6 +17,8 @@ use valhil_drivers::sensors::SensorReader;
 use crate::config::{Config, Schedule};
 use crate::ipc::samples::StateEstimate;
 use crate::ipc::services::{SamplePublisher, Stream, StreamWaker};
+use crate::journal::{JournalWriter, SensorsRecord};
+use crate::nodes::tape::{Tape, TapedBus};
 use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, ProcessBus, schedule_of};
 use crate::rtloop::{Tick, Wake};
 
@@ -89,14 +91,43 @@ impl<B: CanBus> Node for SensorsNode<B> {
     }
 }
 
-/// The sensors node's streams: it publishes `state` and wakes the loops it triggers.
+/// The sensors node's streams: it publishes `state` and wakes the loops it triggers. With
+/// `run.journal`, it also journals every tick, with the tick's [`Tape`] of the bus (see
+/// [`crate::journal::records`]).
 pub struct SensorsPorts {
     state: SamplePublisher<StateEstimate>,
     wake: StreamWaker,
+    journal: Option<(JournalWriter, Tape)>,
 }
 
 impl<B: CanBus> Ports<SensorsNode<B>> for SensorsPorts {
-    fn read(&mut self) {}
+    fn read(&mut self) {
+        if let Some((_, tape)) = &self.journal {
+            tape.borrow_mut().begin_tick();
+        }
+    }
+
+    fn started(&mut self, now_ns: u64) {
+        if let Some((j, _)) = &self.journal {
+            j.set_start_ns(now_ns);
+        }
+    }
+
+    fn after_tick(&mut self, tick: &Tick, output: &Option<StateEstimate>) {
+        if let Some((j, tape)) = &self.journal {
+            let mut t = tape.borrow_mut();
+            j.push_with(tick, |out| {
+                SensorsRecord::encode_parts(tick, &t, output, out)
+            });
+            t.clear();
+        }
+    }
+
+    fn close(&mut self, events: &mut dyn EventSink) {
+        if let Some((j, _)) = self.journal.take() {
+            crate::nodes::close_journal(j, events);
+        }
+    }
 
     fn write(&mut self, output: &Option<StateEstimate>) {
         if let Some(s) = output
@@ -113,10 +144,30 @@ impl<B: CanBus> Ports<SensorsNode<B>> for SensorsPorts {
     }
 }
 
-/// Opens the sensors node's bus participant and streams (for [`crate::nodes::run`]).
-pub fn open(ctx: &mut NodeContext) -> Result<(SensorsNode<ProcessBus>, SensorsPorts)> {
-    let node = SensorsNode::new(&ctx.cfg, ctx.bus()?)?;
+/// The sensors node of a process: on its bus participant, taped when the node journals.
+pub type ProcessSensors = SensorsNode<TapedBus<ProcessBus>>;
+
+/// Opens the sensors node's bus participant and streams, and its journal with `run.journal`
+/// (for [`crate::nodes::run`]).
+pub fn open(ctx: &mut NodeContext) -> Result<(ProcessSensors, SensorsPorts)> {
+    let cfg = ctx.cfg.clone();
+    let journal = ctx.open_journal(
+        &cfg,
+        crate::nodes::incarnation_from_env()?,
+        None,
+        crate::journal::DEFAULT_RING_RECORDS,
+        1024,
+    )?;
+    let tape = journal.as_ref().map(|_| Tape::default());
+    let node = SensorsNode::new(&cfg, TapedBus::new(ctx.bus()?, tape.clone()))?;
     let state = ctx.services.publisher::<StateEstimate>(Stream::State)?;
     let wake = ctx.services.waker(Stream::State)?;
-    Ok((node, SensorsPorts { state, wake }))
+    Ok((
+        node,
+        SensorsPorts {
+            state,
+            wake,
+            journal: journal.zip(tape),
+        },
+    ))
 }

@@ -83,10 +83,10 @@ pub(super) struct Spawner {
     pub(super) prefix: String,
     /// The run's command secret (given to the actuators only).
     pub(super) secret: u64,
-    /// Incarnations of the control node started so far.
-    pub(super) control_incarnations: u64,
-    /// The run folder (the control node's journal goes there, and the plant reads the run's
-    /// faults from it: [`crate::faults::write_run_faults`]).
+    /// Incarnations started so far, per node (in the order of [`crate::nodes::NODES`]).
+    pub(super) incarnations: [u64; 4],
+    /// The run folder (the nodes' journals go there, and the plant reads the run's faults
+    /// from it: [`crate::faults::write_run_faults`]).
     pub(super) run_dir: PathBuf,
     /// The run's start (`CLOCK_MONOTONIC` ns), handed to every node ([`crate::faults`]).
     pub(super) run_start_ns: u64,
@@ -118,7 +118,12 @@ impl Spawner {
             .env_remove(sv::CONTROL_INCARNATION_ENV)
             .env_remove(sv::CONTROL_TOKEN_ENV)
             .env_remove(crate::faults::RUN_FAULTS_ENV)
-            .env_remove(crate::params::RUN_PARAMS_ENV);
+            .env_remove(crate::params::RUN_PARAMS_ENV)
+            .env(crate::journal::RUN_DIR_ENV, &self.run_dir)
+            .env(
+                crate::journal::INCARNATION_ENV,
+                (self.incarnations[name as usize] + 1).to_string(),
+            );
         match name {
             NodeName::Plant => {
                 cmd.env(
@@ -131,13 +136,12 @@ impl Spawner {
                     .env(crate::params::RUN_PARAMS_ENV, &self.params_file);
             }
             NodeName::Control => {
-                let n = self.control_incarnations + 1;
+                let n = self.incarnations[NodeName::Control as usize] + 1;
                 cmd.env(sv::CONTROL_INCARNATION_ENV, n.to_string())
                     .env(
                         sv::CONTROL_TOKEN_ENV,
                         sv::incarnation_token(self.secret, n).to_string(),
                     )
-                    .env(crate::journal::RUN_DIR_ENV, &self.run_dir)
                     .env(crate::params::RUN_PARAMS_ENV, &self.params_file);
             }
             _ => {}
@@ -146,9 +150,7 @@ impl Spawner {
         let child = cmd
             .spawn()
             .with_context(|| format!("spawning the {} node", name.name()))?;
-        if name == NodeName::Control {
-            self.control_incarnations += 1;
-        }
+        self.incarnations[name as usize] += 1;
         Ok(child)
     }
 

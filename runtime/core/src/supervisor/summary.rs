@@ -73,6 +73,51 @@ fn timer_name() -> String {
     "timer".into()
 }
 
+/// One journal of a run, as its header says (see [`crate::journal`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JournalFigures {
+    /// The file.
+    pub path: PathBuf,
+    /// The node that wrote it (empty when its header could not be read).
+    pub node: String,
+    /// Its incarnation.
+    pub incarnation: u64,
+    /// Records (ticks) written; 0 when the writer never closed it.
+    pub records: u64,
+    /// The file's size (bytes).
+    pub bytes: u64,
+    /// Closed by its writer, no record dropped.
+    pub complete: bool,
+    /// From the node's start to its last record (s); 0 when the writer never closed it.
+    pub span_s: f64,
+    /// `bytes` per minute of `span_s` (MB, 10^6 bytes); NaN (null in JSON) without a span.
+    #[serde(deserialize_with = "f64_or_nan")]
+    pub mb_per_min: f64,
+}
+
+impl JournalFigures {
+    /// Reads the figures of the journal `path` from its header.
+    pub fn of(path: &std::path::Path) -> Self {
+        let bytes = std::fs::metadata(path).map_or(0, |m| m.len());
+        let h = crate::journal::JournalHeader::read(path).ok();
+        let span_s = h.as_ref().map_or(0.0, |h| h.span_s());
+        Self {
+            path: path.to_path_buf(),
+            node: h.as_ref().map_or(String::new(), |h| h.node.clone()),
+            incarnation: h.as_ref().map_or(0, |h| h.incarnation),
+            records: h.as_ref().map_or(0, |h| h.records),
+            bytes,
+            complete: h.as_ref().is_some_and(|h| h.is_complete()),
+            span_s,
+            mb_per_min: if span_s > 0.0 {
+                bytes as f64 / 1e6 / span_s * 60.0
+            } else {
+                f64::NAN
+            },
+        }
+    }
+}
+
 /// Order statistics of a latency over a run (µs).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, Default, PartialEq)]
 pub struct LatencyFigures {
@@ -239,10 +284,14 @@ pub struct RunSummary {
     pub sensor_to_esc: LatencyFigures,
     /// The run folder (config, logs).
     pub run_dir: PathBuf,
-    /// The journals the run's nodes wrote (`run.journal`; only the control node's so far),
-    /// one per incarnation, for `valhil replay`.
+    /// The journals the run's nodes wrote (`run.journal`: the control, actuators and sensors
+    /// nodes'), one per incarnation, for `valhil replay`.
     #[serde(default)]
     pub journals: Vec<PathBuf>,
+    /// What each of [`Self::journals`] holds, from its header: ticks, bytes, the time it
+    /// covers and its size per minute.
+    #[serde(default)]
+    pub journal_figures: Vec<JournalFigures>,
     /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`), also when
     /// it is only partly written (see [`Self::rrd_status`]).
     pub rrd: Option<PathBuf>,
@@ -478,8 +527,22 @@ impl RunSummary {
             );
         }
         for j in &self.journals {
+            let f = self.journal_figures.iter().find(|f| &f.path == j);
+            let what = f.map_or(String::new(), |f| {
+                if f.complete {
+                    format!(
+                        "{} ticks, {:.2} MB over {:.1} s: {:.1} MB per minute; ",
+                        f.records,
+                        f.bytes as f64 / 1e6,
+                        f.span_s,
+                        f.mb_per_min
+                    )
+                } else {
+                    format!("incomplete, {:.2} MB; ", f.bytes as f64 / 1e6)
+                }
+            });
             s += &format!(
-                "  journal: {} (replay it with `valhil replay {}`)\n",
+                "  journal: {} ({what}replay it with `valhil replay {}`)\n",
                 j.display(),
                 j.display()
             );
@@ -857,6 +920,7 @@ mod tests {
             },
             run_dir: "/tmp/run".into(),
             journals: Vec::new(),
+            journal_figures: Vec::new(),
             rrd: Some("/tmp/x.rrd".into()),
             rrd_status: Some(RrdStatus::Partial),
             logger_samples: Some(1_000_000),
@@ -1019,6 +1083,7 @@ mod tests {
             "sensor_to_esc",
             "run_dir",
             "journals",
+            "journal_figures",
             "rrd",
             "rrd_status",
             "logger_samples",

@@ -510,7 +510,7 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         config: config_path.clone(),
         prefix: prefix.clone(),
         secret: crate::supervision::new_secret(),
-        control_incarnations: 0,
+        incarnations: [0; 4],
         run_dir: run_dir.clone(),
         params_file: live_params.file().to_path_buf(),
     };
@@ -901,6 +901,10 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
         state_to_command_median_us: 0.0,
         state_to_command: Default::default(),
         sensor_to_esc: Default::default(),
+        journal_figures: journals_in(&run_dir)
+            .iter()
+            .map(|j| super::summary::JournalFigures::of(j))
+            .collect(),
         journals: journals_in(&run_dir),
         run_dir,
         rrd,

@@ -17,6 +17,8 @@ use crate::ipc::samples::{
     OperatorCommand, ParamChange, StateEstimate,
 };
 use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream, StreamWaiter};
+use crate::journal::{ActuatorsRecord, JournalWriter};
+use crate::nodes::tape::{Tape, TapedBus, TapedTics};
 use crate::nodes::{
     EventSink, Node, NodeContext, NodeName, Ports, ProcessBus, STATE_STALE_NS,
     max_liftable_mass_kg, run_mass_kg, schedule_of,
@@ -371,7 +373,8 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
 }
 
 /// The actuators node's streams: it reads `command`, `operator` and `state` and publishes
-/// `feedback`.
+/// `feedback`. With `run.journal`, it also journals every tick, with the tick's [`Tape`] of
+/// the bus and the Tic boards (see [`crate::journal::records`]).
 pub struct ActuatorsPorts {
     command: SampleSubscriber<ActuatorCommand>,
     operator: SampleSubscriber<OperatorCommand>,
@@ -380,6 +383,8 @@ pub struct ActuatorsPorts {
     feedback: SamplePublisher<ActuatorFeedback>,
     waiter: Option<StreamWaiter>,
     pending: Option<ActuatorCommand>,
+    journal: Option<(JournalWriter, Tape)>,
+    last_input: ActuatorsInput,
 }
 
 impl<B: CanBus, T: TicLink> Ports<ActuatorsNode<B, T>> for ActuatorsPorts {
@@ -389,16 +394,43 @@ impl<B: CanBus, T: TicLink> Ports<ActuatorsNode<B, T>> for ActuatorsPorts {
         // The sample that triggered the tick, unless a newer one arrived since.
         let pending = self.pending.take();
         let command = self.command.latest().ok().flatten().or(pending);
-        ActuatorsInput {
+        let input = ActuatorsInput {
             operator,
             command: command.or(self.command.last().copied()),
             state: self.state.latest().ok().flatten(),
             param: self.params.oldest().ok().flatten(),
+        };
+        if let Some((_, tape)) = &self.journal {
+            tape.borrow_mut().begin_tick();
+            self.last_input.clone_from(&input);
         }
+        input
     }
 
     fn write(&mut self, output: &ActuatorFeedback) {
         let _ = self.feedback.publish_stamped(*output);
+    }
+
+    fn started(&mut self, now_ns: u64) {
+        if let Some((j, _)) = &self.journal {
+            j.set_start_ns(now_ns);
+        }
+    }
+
+    fn after_tick(&mut self, tick: &Tick, output: &ActuatorFeedback) {
+        if let Some((j, tape)) = &self.journal {
+            let mut t = tape.borrow_mut();
+            j.push_with(tick, |out| {
+                ActuatorsRecord::encode_parts(tick, &self.last_input, &t, output, out)
+            });
+            t.clear();
+        }
+    }
+
+    fn close(&mut self, events: &mut dyn EventSink) {
+        if let Some((j, _)) = self.journal.take() {
+            crate::nodes::close_journal(j, events);
+        }
     }
 
     /// Triggered by a new `command` sample: its stamp.
@@ -416,8 +448,14 @@ impl<B: CanBus, T: TicLink> Ports<ActuatorsNode<B, T>> for ActuatorsPorts {
     }
 }
 
-/// The actuators node of a process: on its bus participant, with its Tic thread.
-pub type ProcessActuators = ActuatorsNode<ProcessBus, TicThread>;
+/// The actuators node of a process: on its bus participant, with its Tic thread, both taped
+/// when the node journals.
+pub type ProcessActuators = ActuatorsNode<TapedBus<ProcessBus>, TapedTics<TicThread>>;
+
+/// The ring of the actuators' journal: 4 s of ticks at 400 Hz.
+const JOURNAL_RING_RECORDS: usize = 1600;
+/// Each buffer of that ring (bytes): a record with a dozen frames takes about 1200.
+const JOURNAL_RECORD_BYTES: usize = 4096;
 
 /// Opens the actuators node's bus participant, starts its Tic thread (VAL: on `run.tic.ports`,
 /// where `emulated` means `tic_port`, the plant's pty) and opens its streams (for
@@ -441,9 +479,20 @@ pub fn open(
             Schedule::Timer => None,
         },
         pending: None,
+        journal: None,
+        last_input: ActuatorsInput::default(),
     };
     let neutral_m = cfg.plant.arms.nominal_m();
     let guard = CommandGuard::from_env()?;
+    let incarnation = crate::nodes::incarnation_from_env()?;
+    let journal = ctx.open_journal(
+        cfg,
+        incarnation,
+        guard.secret(),
+        JOURNAL_RING_RECORDS,
+        JOURNAL_RECORD_BYTES,
+    )?;
+    let tape = journal.as_ref().map(|_| Tape::default());
     let tics = if cfg.run.airframe == Airframe::Val {
         let port_paths: Vec<String> = cfg
             .run
@@ -466,7 +515,16 @@ pub fn open(
     } else {
         TicThread::idle(neutral_m)
     };
-    let node = ActuatorsNode::new(cfg, ActuatorsDevices { bus, tics, guard })?;
+    let devices = ActuatorsDevices {
+        bus: TapedBus::new(bus, tape.clone()),
+        tics: TapedTics::new(tics, tape.clone()),
+        guard,
+    };
+    let node = ActuatorsNode::new(cfg, devices)?;
+    let ports = ActuatorsPorts {
+        journal: journal.zip(tape),
+        ..ports
+    };
     Ok((node, ports))
 }
 
