@@ -310,3 +310,50 @@ fn an_esc_gone_silent_replays_its_failsafe_at_the_recorded_tick() {
     let (rec, rep) = line.split_once(", replayed ").unwrap();
     assert_eq!(rec.split("recorded ").nth(1), Some(rep), "{line}");
 }
+
+/// `valhil bench journal`, one short pair: both variants flown, the journaled run's three
+/// journals sized and replayed identically here, the other run's none (no timing is judged).
+#[test]
+fn bench_journal_flies_both_variants_and_replays_the_journals() {
+    let _one = serial();
+    let dir = scratch("bench-journal");
+    let o = valhil(
+        &[
+            "bench",
+            "journal",
+            "--pairs",
+            "1",
+            "--duration-s",
+            "3",
+            "--json",
+        ],
+        &dir,
+    );
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"));
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2, "{v}");
+    // ABBA: the first pair flies without the journal first.
+    assert_eq!(runs[0]["journal"], false, "{v}");
+    assert_eq!(runs[1]["journal"], true, "{v}");
+    let list = |run: &serde_json::Value, key: &str| run[key].as_array().unwrap().clone();
+    assert!(
+        list(&runs[0], "mb_per_min").iter().all(|x| x.is_null()),
+        "{v}"
+    );
+    for key in ["mb_per_min", "replay_speed_x", "jitter_p99_us"] {
+        let on = list(&runs[1], key);
+        assert_eq!(on.len(), 3, "{v}");
+        assert!(
+            on.iter().all(|x| x.as_f64().is_some_and(|x| x > 0.0)),
+            "{key}: {v}"
+        );
+    }
+    assert_eq!(runs[1]["replays_identical"], true, "{v}");
+    assert_eq!(v["ratios"][1].as_array().unwrap().len(), 1, "{v}");
+}

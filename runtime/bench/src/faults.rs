@@ -7,12 +7,10 @@
 //! [`FaultyBus`]: valhil_drivers::can::faulty::FaultyBus
 
 use std::path::Path;
-use std::process::Command;
 
 use anyhow::{Context, Result};
 use serde::Serialize;
 use valhil_core::stats::median_of_finite;
-use valhil_core::supervisor::RunSummary;
 
 /// One run's figures.
 #[derive(Debug, Clone, Serialize)]
@@ -136,32 +134,13 @@ pub fn config(injector: bool) -> String {
 }
 
 fn one_run(exe: &Path, dir: &Path, injector: bool, duration_s: f64) -> Result<FaultsRun> {
-    let cfg = dir.join(format!("injector-{injector}.toml"));
-    std::fs::write(&cfg, config(injector)).with_context(|| format!("writing {}", cfg.display()))?;
-    let bus = format!("shm:benchfaults{}", std::process::id());
-    let out = Command::new(exe)
-        .arg("run")
-        .arg("--config")
-        .arg(&cfg)
-        .args([
-            "--json",
-            "--no-logger",
-            "--duration",
-            &duration_s.to_string(),
-            "--bus",
-            &bus,
-        ])
-        .current_dir(dir)
-        .output()
-        .context("spawning valhil run")?;
-    anyhow::ensure!(
-        out.status.success(),
-        "valhil run (injector {}) failed: {}",
-        if injector { "present" } else { "absent" },
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let s = RunSummary::from_json(&String::from_utf8_lossy(&out.stdout))
-        .context("reading the run's summary")?;
+    let s = crate::fly(
+        exe,
+        dir,
+        &format!("injector-{injector}"),
+        &config(injector),
+        &["--no-logger", "--duration", &duration_s.to_string()],
+    )?;
     let jitter = |n: &str| s.loops.get(n).map_or(f64::NAN, |l| l.jitter_p99_us);
     Ok(FaultsRun {
         injector,

@@ -80,6 +80,19 @@ pub enum BenchWhat {
         #[arg(long, default_value_t = 15.0, value_parser = f64_in(2.0, 3600.0, "s"))]
         duration_s: f64,
     },
+    /// What journaling costs the loops (wake jitter p99 of the sensors, control and actuators
+    /// with `run.journal` on against off, in paired hovers, ABBA order), each journal's size
+    /// per minute, and each journal replayed here, timed (speed as a multiple of real time).
+    Journal {
+        #[command(flatten)]
+        common: Common,
+        /// Pairs of runs (1..=1000).
+        #[arg(long, default_value_t = 3, value_parser = usize_in(1, 1000))]
+        pairs: usize,
+        /// Length of each run (s, 2..=3600).
+        #[arg(long, default_value_t = 15.0, value_parser = f64_in(2.0, 3600.0, "s"))]
+        duration_s: f64,
+    },
     /// Sensor frame sent to ESC command frame sent in each schedule (`run.schedule`: timer,
     /// triggered), whole `valhil run`s alternated ABBA, next to the floor of the chain's hops
     /// (the shm bus between processes, raw iceoryx2 sample + event wake-up) measured in the
@@ -204,6 +217,16 @@ pub fn bench(what: BenchWhat) -> Result<()> {
         } => {
             let r = with_scratch("faults", |exe, dir| {
                 valhil_bench::faults::bench_faults(exe, dir, pairs, duration_s)
+            })?;
+            print_report(common.json, &r, |r| r.render())
+        }
+        BenchWhat::Journal {
+            common,
+            pairs,
+            duration_s,
+        } => {
+            let r = with_scratch("journal", |exe, dir| {
+                valhil_bench::journal::bench_journal(exe, dir, pairs, duration_s)
             })?;
             print_report(common.json, &r, |r| r.render())
         }
