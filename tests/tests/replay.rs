@@ -1,15 +1,15 @@
-//! `valhil run` journals its control, actuators and sensors nodes and `valhil replay` replays
-//! each journal to zero differences: once with `--journal` on the timer schedule, once with
-//! `run.journal = true` on the triggered one. A changed key shows as a difference in each
+//! `valhil run` journals every node (plant, sensors, control, actuators) and `valhil replay`
+//! replays each journal to zero differences: once with `--journal` on the timer schedule, once
+//! with `run.journal = true` on the triggered one. A changed key shows as a difference in each
 //! node; a control node killed and restarted leaves one journal per incarnation; a run with an
-//! ESC gone silent replays its failsafe at the recorded tick. The plant is not journaled.
+//! ESC gone silent replays the plant's fault and the actuators' failsafe at the recorded tick.
 
 use std::path::{Path, PathBuf};
 
 use valhil_tests::run::{Run, scratch, serial, unique, valhil, write_config};
 
 /// The journaled nodes, in the order the summary lists their journals (sorted by name).
-const JOURNALED: [&str; 3] = ["actuators", "control", "sensors"];
+const JOURNALED: [&str; 4] = ["actuators", "control", "plant", "sensors"];
 
 /// The tick count a node reported for its journal when it closed it: the line
 /// "[<node>] Info: journal <path>: <n> ticks, <bytes> bytes" on the run's stderr.
@@ -70,7 +70,8 @@ fn record(
         .zip(JOURNALED)
         .map(|((p, f), node)| {
             let ticks = reported_ticks(&out.stderr, &p);
-            // 3 s at 400 Hz (actuators) or 1 kHz, or triggered at the AHRS's 200 Hz.
+            // 3 s at 400 Hz (actuators) or 1 kHz (the plant, always), or triggered at the
+            // AHRS's 200 Hz.
             assert!(ticks > 300, "{}: {ticks} ticks", p.display());
             // The summary's figures come from the journal's header.
             assert_eq!(f["path"].as_str(), p.to_str(), "{f}");
@@ -114,7 +115,7 @@ fn replays_identically(journals: &[(PathBuf, u64)], dir: &Path) {
     // The whole run folder at once: every journal, each identical.
     let run_dir = journals[0].0.parent().unwrap().to_str().unwrap();
     let out = replay(&["replay", run_dir], dir, true);
-    assert_eq!(out.matches("identical: every output").count(), 3, "{out}");
+    assert_eq!(out.matches("identical: every output").count(), 4, "{out}");
     // One node's journals only.
     let out = replay(&["replay", run_dir, "--node", "actuators"], dir, true);
     assert!(
@@ -156,8 +157,15 @@ fn replays_identically(journals: &[(PathBuf, u64)], dir: &Path) {
         "{out}"
     );
     assert!(out.contains("tx[0].data: differs"), "{out}");
+    // A heavier vehicle: the plant's truth differs from the first tick the rotors lift.
+    let plant = journals[2].0.to_str().unwrap();
+    let out = replay(&["replay", plant, "--set", "plant.mass_kg=2.2"], dir, false);
+    assert!(
+        out.contains("first divergence") && out.contains("field truth."),
+        "{out}"
+    );
     // A GNSS timeout shorter than its period: the sensors publish fewer estimates.
-    let sensors = journals[2].0.to_str().unwrap();
+    let sensors = journals[3].0.to_str().unwrap();
     let out = replay(
         &[
             "replay",
@@ -229,6 +237,7 @@ fn a_killed_and_restarted_control_node_replays_each_incarnation() {
             run_dir.join("actuators-1.journal"),
             run_dir.join("control-1.journal"),
             run_dir.join("control-2.journal"),
+            run_dir.join("plant-1.journal"),
             run_dir.join("sensors-1.journal"),
         ],
         "{}",
@@ -247,6 +256,7 @@ fn a_killed_and_restarted_control_node_replays_each_incarnation() {
         (journals[2].to_str().unwrap(), None),
         (journals[0].to_str().unwrap(), None),
         (journals[3].to_str().unwrap(), None),
+        (journals[4].to_str().unwrap(), None),
     ] {
         let mut args = vec!["replay", path];
         args.extend(extra);
@@ -311,7 +321,7 @@ fn an_esc_gone_silent_replays_its_failsafe_at_the_recorded_tick() {
     assert_eq!(rec.split("recorded ").nth(1), Some(rep), "{line}");
 }
 
-/// `valhil bench journal`, one short pair: both variants flown, the journaled run's three
+/// `valhil bench journal`, one short pair: both variants flown, the journaled run's four
 /// journals sized and replayed identically here, the other run's none (no timing is judged).
 #[test]
 fn bench_journal_flies_both_variants_and_replays_the_journals() {
@@ -348,12 +358,12 @@ fn bench_journal_flies_both_variants_and_replays_the_journals() {
     );
     for key in ["mb_per_min", "replay_speed_x", "jitter_p99_us"] {
         let on = list(&runs[1], key);
-        assert_eq!(on.len(), 3, "{v}");
+        assert_eq!(on.len(), 4, "{v}");
         assert!(
             on.iter().all(|x| x.as_f64().is_some_and(|x| x > 0.0)),
             "{key}: {v}"
         );
     }
     assert_eq!(runs[1]["replays_identical"], true, "{v}");
-    assert_eq!(v["ratios"][1].as_array().unwrap().len(), 1, "{v}");
+    assert_eq!(v["ratios"][2].as_array().unwrap().len(), 1, "{v}");
 }

@@ -1,8 +1,8 @@
 //! `valhil bench journal`: what journaling costs the loops, how big the journals grow and how
 //! fast they replay. Paired `valhil run`s of the same hover on the timer schedule, one with
-//! `run.journal = true` and one without, in ABBA order; per pair the ratio of the control,
-//! actuators and sensors loops' wake jitter p99 (journal on / off), and the median of the
-//! ratios (issue 12's target: <= 1.05 for the control loop). For each run that journaled: each
+//! `run.journal = true` and one without, in ABBA order; per pair the ratio of the plant,
+//! sensors, control and actuators loops' wake jitter p99 (journal on / off), and the median of
+//! the ratios (issue 12's target: <= 1.05 for the control loop). For each run that journaled: each
 //! node's journal size per minute (from the summary's `journal_figures`), and each journal
 //! replayed in this process, timed: the replay's speed as a multiple of the time the journal
 //! covers (target >= 100 for the control node: the 94 s default mission in under 1 s).
@@ -13,29 +13,30 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use serde::Serialize;
 use valhil_core::journal::replay::{
-    journal_config, replay_actuators, replay_control, replay_sensors,
+    journal_config, replay_actuators, replay_control, replay_plant, replay_sensors,
 };
-use valhil_core::journal::{ActuatorsJournal, Journal, SensorsJournal};
+use valhil_core::journal::{ActuatorsJournal, Journal, PlantJournal, SensorsJournal};
 use valhil_core::stats::median_of_finite;
 use valhil_core::supervisor::RunSummary;
 
 /// The nodes that journal, in the order the figures list them.
-pub const NODES: [&str; 3] = ["sensors", "control", "actuators"];
+pub const NODES: [&str; 4] = ["plant", "sensors", "control", "actuators"];
 
 /// One run's figures.
 #[derive(Debug, Clone, Serialize)]
 pub struct JournalRun {
     /// The run journaled.
     pub journal: bool,
-    /// Wake jitter p99 of the sensors, control and actuators loops (µs), in [`NODES`] order.
-    pub jitter_p99_us: [f64; 3],
+    /// Wake jitter p99 of the plant, sensors, control and actuators loops (µs), in [`NODES`]
+    /// order.
+    pub jitter_p99_us: [f64; 4],
     /// Deadline misses, all loops.
     pub misses: u64,
     /// Journal size per minute of each node (MB), in [`NODES`] order; NaN without a journal.
-    pub mb_per_min: [f64; 3],
+    pub mb_per_min: [f64; 4],
     /// Each node's journal replayed in this process: journal span / replay wall time, in
     /// [`NODES`] order; NaN without a journal.
-    pub replay_speed_x: [f64; 3],
+    pub replay_speed_x: [f64; 4],
     /// Each replay was identical to the recording.
     pub replays_identical: bool,
 }
@@ -48,13 +49,13 @@ pub struct JournalBench {
     /// Every run, in the order flown.
     pub runs: Vec<JournalRun>,
     /// Per node ([`NODES`] order), per pair: jitter p99 journal on / off.
-    pub ratios: [Vec<f64>; 3],
+    pub ratios: [Vec<f64>; 4],
     /// Per node: the median of its ratios (target for the control loop <= 1.05).
-    pub median_ratio: [f64; 3],
+    pub median_ratio: [f64; 4],
     /// Per node: the median journal size per minute (MB).
-    pub median_mb_per_min: [f64; 3],
+    pub median_mb_per_min: [f64; 4],
     /// Per node: the median replay speed (multiple of real time; target for control >= 100).
-    pub median_replay_speed_x: [f64; 3],
+    pub median_replay_speed_x: [f64; 4],
 }
 
 /// The hover every run flies, journaled or not.
@@ -80,6 +81,10 @@ fn timed_replay(node: &str, path: &Path) -> Result<(f64, bool)> {
                 j.header.span_s(),
             )
         }
+        "plant" => {
+            let j = PlantJournal::open(path)?;
+            (replay_plant(&j, &journal_config(&j)?)?, j.header.span_s())
+        }
         _ => {
             let j = SensorsJournal::open(path)?;
             (replay_sensors(&j, &journal_config(&j)?)?, j.header.span_s())
@@ -102,8 +107,8 @@ fn one_run(exe: &Path, dir: &Path, journal: bool, duration_s: f64) -> Result<Jou
         journal,
         jitter_p99_us: NODES.map(jitter),
         misses: s.loops.values().map(|l| l.misses).sum(),
-        mb_per_min: [f64::NAN; 3],
-        replay_speed_x: [f64::NAN; 3],
+        mb_per_min: [f64::NAN; 4],
+        replay_speed_x: [f64::NAN; 4],
         replays_identical: true,
     };
     for f in &s.journal_figures {
@@ -135,7 +140,7 @@ pub fn bench_journal(
     );
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut runs = Vec::new();
-    let mut ratios: [Vec<f64>; 3] = Default::default();
+    let mut ratios: [Vec<f64>; 4] = Default::default();
     for p in 0..pairs {
         let order = if p % 2 == 0 {
             [false, true]
@@ -146,12 +151,13 @@ pub fn bench_journal(
         for journal in order {
             let r = one_run(exe, dir, journal, duration_s)?;
             eprintln!(
-                "bench journal: run {} (journal {}): jitter p99 sensors {:.1} us, control {:.1} us, actuators {:.1} us",
+                "bench journal: run {} (journal {}): jitter p99 plant {:.1} us, sensors {:.1} us, control {:.1} us, actuators {:.1} us",
                 runs.len() + 1,
                 if journal { "on" } else { "off" },
                 r.jitter_p99_us[0],
                 r.jitter_p99_us[1],
-                r.jitter_p99_us[2]
+                r.jitter_p99_us[2],
+                r.jitter_p99_us[3]
             );
             pair.push(r.clone());
             runs.push(r);
@@ -192,12 +198,13 @@ impl JournalBench {
         );
         for (i, r) in self.runs.iter().enumerate() {
             s += &format!(
-                "  run {:2} journal {:3}  jitter p99 sensors {:7.1} us  control {:7.1} us  actuators {:7.1} us  misses {}{}\n",
+                "  run {:2} journal {:3}  jitter p99 plant {:7.1} us  sensors {:7.1} us  control {:7.1} us  actuators {:7.1} us  misses {}{}\n",
                 i + 1,
                 if r.journal { "on" } else { "off" },
                 r.jitter_p99_us[0],
                 r.jitter_p99_us[1],
                 r.jitter_p99_us[2],
+                r.jitter_p99_us[3],
                 r.misses,
                 if r.journal && !r.replays_identical {
                     "  (a replay differed)"
@@ -206,19 +213,17 @@ impl JournalBench {
                 }
             );
         }
+        let [p, se, c, a] = self.median_ratio;
         s += &format!(
-            "  median ratio on/off: sensors {:.3}, control {:.3} (target <= 1.05), actuators {:.3}\n",
-            self.median_ratio[0], self.median_ratio[1], self.median_ratio[2]
+            "  median ratio on/off: plant {p:.3}, sensors {se:.3}, control {c:.3} (target <= 1.05), actuators {a:.3}\n"
         );
+        let [p, se, c, a] = self.median_mb_per_min;
         s += &format!(
-            "  journal size per minute (median): sensors {:.1} MB, control {:.1} MB, actuators {:.1} MB\n",
-            self.median_mb_per_min[0], self.median_mb_per_min[1], self.median_mb_per_min[2]
+            "  journal size per minute (median): plant {p:.1} MB, sensors {se:.1} MB, control {c:.1} MB, actuators {a:.1} MB\n"
         );
+        let [p, se, c, a] = self.median_replay_speed_x;
         s += &format!(
-            "  replay speed, in this process (median, x real time): sensors {:.0}, control {:.0} (target >= 100), actuators {:.0}\n",
-            self.median_replay_speed_x[0],
-            self.median_replay_speed_x[1],
-            self.median_replay_speed_x[2]
+            "  replay speed, in this process (median, x real time): plant {p:.0}, sensors {se:.0}, control {c:.0} (target >= 100), actuators {a:.0}\n"
         );
         s
     }

@@ -80,8 +80,8 @@ pub enum BenchWhat {
         #[arg(long, default_value_t = 15.0, value_parser = f64_in(2.0, 3600.0, "s"))]
         duration_s: f64,
     },
-    /// What journaling costs the loops (wake jitter p99 of the sensors, control and actuators
-    /// with `run.journal` on against off, in paired hovers, ABBA order), each journal's size
+    /// What journaling costs the loops (wake jitter p99 of the plant, sensors, control and
+    /// actuators with `run.journal` on against off, in paired hovers, ABBA order), each journal's size
     /// per minute, and each journal replayed here, timed (speed as a multiple of real time).
     Journal {
         #[command(flatten)]

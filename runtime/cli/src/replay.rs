@@ -1,6 +1,6 @@
 //! `valhil replay`: re-executes a journaled node's step logic on its recorded inputs and
-//! compares its outputs with the recorded ones, bit for bit. The control, actuators and
-//! sensors nodes are journaled; the plant, which stands in for the hardware, is not.
+//! compares its outputs with the recorded ones, bit for bit. Every node is journaled: the
+//! plant, the sensors, control and the actuators.
 
 use std::path::PathBuf;
 
@@ -8,10 +8,12 @@ use anyhow::{Context, Result};
 use clap::Args;
 use valhil_core::config::Config;
 use valhil_core::journal::replay::{
-    ReplayReport, journal_config, replay_actuators, replay_control, replay_sensors, with_set,
+    ReplayReport, journal_config, replay_actuators, replay_control, replay_plant, replay_sensors,
+    with_set,
 };
 use valhil_core::journal::{
-    ActuatorsJournal, Journal, JournalHeader, NodeJournal, SensorsJournal, VALHIL_VERSION,
+    ActuatorsJournal, Journal, JournalHeader, NodeJournal, PlantJournal, SensorsJournal,
+    VALHIL_VERSION,
 };
 use valhil_core::nodes::NodeName;
 
@@ -146,8 +148,13 @@ fn replay_one(path: &std::path::Path, a: &ReplayArgs) -> Result<(JournalHeader, 
             let r = replay_sensors(&j, &config_of(&j, a)?).with_context(ctx)?;
             Ok((j.header, r))
         }
-        _ => anyhow::bail!(
-            "{}: a journal of the `{node}` node, which valhil does not replay (control, actuators and sensors journals are)",
+        Some(NodeName::Plant) => {
+            let j: PlantJournal = open(path, a)?;
+            let r = replay_plant(&j, &config_of(&j, a)?).with_context(ctx)?;
+            Ok((j.header, r))
+        }
+        None => anyhow::bail!(
+            "{}: a journal of the `{node}` node, which valhil does not know",
             path.display()
         ),
     }

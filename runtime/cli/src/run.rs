@@ -44,8 +44,8 @@ pub struct RunArgs {
     /// Fly unrecorded: no valhil-logger, whatever `[run] logger` says.
     #[arg(long, conflicts_with_all = ["rrd", "connect"])]
     no_logger: bool,
-    /// Journal the sensors, control and actuators nodes' ticks into the run folder, one
-    /// <node>-<incarnation>.journal per incarnation, for `valhil replay` (sets `run.journal`).
+    /// Journal every node's ticks into the run folder, one <node>-<incarnation>.journal per
+    /// incarnation, for `valhil replay` (sets `run.journal`).
     #[arg(long)]
     journal: bool,
 }

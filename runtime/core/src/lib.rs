@@ -12,8 +12,8 @@
 //! - [`supervisor`]: `valhil run`: process control, the supervise loop, the summary, operator
 //!   commands, the CAN log, the bus lock and the `--check` dry run.
 //! - [`supervision`]: nodes stop with their supervisor; only its control node commands.
-//! - [`journal`]: per-tick journals of the sensors, control and actuators nodes and their
-//!   bit-for-bit replay (`valhil replay`); the plant is not journaled.
+//! - [`journal`]: per-tick journals of every node and their bit-for-bit replay
+//!   (`valhil replay`).
 //! - [`files`]: the run folder's files rewritten while a run goes (whole or not at all).
 //! - [`params`]: the live parameters of a run (`valhil param`): which keys, their checks, the
 //!   run folder's record of changes.

@@ -189,6 +189,10 @@ pub struct TicPtyEmulator {
     _slave: serialport::TTYPort,
     path: PathBuf,
     buf: Vec<u8>,
+    /// What the last [`service`](Self::service) read and answered, when recording.
+    record_io: bool,
+    last_rx: Vec<u8>,
+    last_tx: Vec<u8>,
 }
 
 impl TicPtyEmulator {
@@ -203,7 +207,23 @@ impl TicPtyEmulator {
             _slave: slave,
             path: PathBuf::from(name),
             buf: vec![0; 4096],
+            record_io: false,
+            last_rx: Vec::new(),
+            last_tx: Vec::new(),
         })
+    }
+
+    /// Keeps (`true`) what each [`service`](Self::service) reads and answers, for
+    /// [`last_io`](Self::last_io): a journaling plant records its pty traffic so that its
+    /// replay can feed the same bytes to a [`TicBus`] of its own.
+    pub fn record_io(&mut self, on: bool) {
+        self.record_io = on;
+    }
+
+    /// The bytes the last [`service`](Self::service) read and the answers the boards gave
+    /// (written, or dropped when the write timed out), when recording; empty otherwise.
+    pub fn last_io(&self) -> (&[u8], &[u8]) {
+        (&self.last_rx, &self.last_tx)
     }
 
     /// The device path clients open.
@@ -242,10 +262,18 @@ impl TicPtyEmulator {
             timeout = Duration::ZERO;
         }
         self.bus.advance_to_ns(clock());
+        if self.record_io {
+            self.last_rx.clear();
+            self.last_rx.extend_from_slice(&input);
+            self.last_tx.clear();
+        }
         if input.is_empty() {
             return Ok(0);
         }
         let out = self.bus.receive(&input);
+        if self.record_io {
+            self.last_tx.extend_from_slice(&out);
+        }
         if !out.is_empty() {
             serialport::SerialPort::set_timeout(&mut self.master, Duration::from_millis(100))
                 .map_err(io::Error::from)?;

@@ -267,9 +267,9 @@ pub struct RunConfig {
     pub logger: bool,
     /// Log the run's CAN traffic in candump format (a `.candump` file next to the run folder).
     pub candump: bool,
-    /// Journal the sensors, control and actuators nodes' ticks (tick times, inputs, what their
-    /// devices gave them, outputs) for `valhil replay`: one `<node>-<incarnation>.journal` per
-    /// node incarnation in the run folder. The plant is not journaled.
+    /// Journal every node's ticks (tick times, inputs, what their devices gave them, outputs)
+    /// for `valhil replay`: one `<node>-<incarnation>.journal` per node incarnation in the run
+    /// folder.
     pub journal: bool,
     /// The fault injector ([`crate::faults`]): the plant's bus participants pass through it,
     /// `[[faults]]` and `valhil inject` act. `false`: the plant's frames go straight to the

@@ -7,8 +7,8 @@
 use valhil_drivers::can::{CanFrame, TimestampedFrame};
 
 use crate::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, EscHealth, OperatorCommand, ParamChange, SetpointSample,
-    StateEstimate, TicHealth,
+    ActuatorCommand, ActuatorFeedback, EscHealth, FaultCommand, OperatorCommand, ParamChange,
+    PlantTruth, SetpointSample, StateEstimate, TicHealth,
 };
 use crate::nodes::actuators::tic::TicSnapshot;
 use crate::rtloop::Tick;
@@ -108,7 +108,7 @@ macro_rules! int_fields {
         }
     )*};
 }
-int_fields!(u8, u32, u64);
+int_fields!(u8, u16, u32, u64);
 
 impl Fields for i32 {
     const SIZE: usize = 4;
@@ -350,6 +350,28 @@ struct_fields!(OperatorCommand {
     sequence: u64,
     command: u8,
 });
+struct_fields!(FaultCommand {
+    timestamp_ns: u64,
+    sequence: u64,
+    action: u8,
+    len: u16,
+    text: [u8; crate::ipc::inject::INJECT_TEXT_LEN],
+});
+struct_fields!(PlantTruth {
+    timestamp_ns: u64,
+    sequence: u64,
+    sim_time_s: f64,
+    position_m: [f64; 3],
+    velocity_m_s: [f64; 3],
+    attitude_rad: [f64; 3],
+    rates_rad_s: [f64; 3],
+    rotor_speed_rad_s: [f64; 4],
+    arm_m: [f64; 4],
+    inputs: [f64; 4],
+    on_ground: u8,
+    airborne_once: u8,
+    crashed: u8,
+});
 struct_fields!(TicSnapshot {
     targets_m: [f64; 4],
     measured_m: [f64; 4],
@@ -389,6 +411,8 @@ mod tests {
         check::<ParamChange>(1);
         check::<OperatorCommand>(1);
         check::<TicSnapshot>(1);
+        check::<FaultCommand>(1);
+        check::<PlantTruth>(1);
         assert_eq!(StateEstimate::SIZE, std::mem::size_of::<StateEstimate>());
     }
 

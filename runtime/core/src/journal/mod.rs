@@ -1,7 +1,7 @@
 //! Journals of a node's ticks, for deterministic replay (`valhil replay`).
 //!
-//! The control, actuators and sensors nodes are journaled; the plant node, which stands in for
-//! the hardware, is not. A journal is one file per node incarnation
+//! Every node of a run is journaled: the plant, the sensors, control and the actuators. A
+//! journal is one file per node incarnation
 //! (`<node>-<incarnation>.journal` in the run folder), compact binary, little-endian:
 //!
 //! | bytes | field |
@@ -15,7 +15,8 @@
 //! | 8 | incarnation of the node |
 //! | 8 | the node's start time (`CLOCK_MONOTONIC` ns; 0 until the journal is closed) |
 //! | 8 | the last record's tick (its `wake_ns`; 0 until the journal is closed) |
-//! | 1 + 8 | the actuators' command secret: a presence byte, then the secret (since version 4) |
+//! | 8 | the run's start the plant counts its faults from (`CLOCK_MONOTONIC` ns; 0: none) |
+//! | 1 + 8 | the actuators' command secret: a presence byte, then the secret |
 //! | 2 + n | valhil version (UTF-8) |
 //! | 2 + n | node name |
 //! | 4 + n | the resolved config as TOML text |
@@ -30,15 +31,15 @@
 //! | bytes | field |
 //! |---|---|
 //! | 4 | payload length n |
-//! | n | payload: a [`ControlRecord`], an [`ActuatorsRecord`] or a [`SensorsRecord`] |
+//! | n | payload: a [`ControlRecord`], an [`ActuatorsRecord`], a [`SensorsRecord`] or a [`PlantRecord`] |
 //! | 4 | CRC-32 of the length and the payload |
 //!
 //! A control record's payload is the [`Tick`] (7 × u64: index, seq, deadline (scheduled)
 //! and wake (actual) time, skipped, period, start), then the `state` input (a presence byte,
 //! 0 or 1, then the sample when present), the `feedback` input (likewise), the `param` input (a
 //! live parameter change, likewise; since format version 3) and the output (a presence byte,
-//! then the command and the setpoint). The actuators' and the sensors' records add what their
-//! devices gave them during the tick ([`DeviceTape`]: the CAN frames received, the Tic boards'
+//! then the command and the setpoint). The actuators', the sensors' and the plant's records add
+//! what their devices gave them during the tick ([`DeviceTape`]: the CAN frames received, the Tic boards'
 //! snapshot) and what they sent ([`records`]). Samples are stored field by field in
 //! declaration order without padding ([`codec`]), so a record holds every bit of every field.
 //!
@@ -78,7 +79,7 @@ pub mod crc;
 pub mod records;
 pub mod replay;
 
-pub use records::{ActuatorsRecord, DeviceTape, SensorsRecord};
+pub use records::{ActuatorsRecord, DeviceTape, PlantRecord, SensorsRecord, SerialTape};
 
 use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
@@ -102,7 +103,7 @@ use codec::{Fields, Reader};
 /// The journal's magic bytes.
 pub const MAGIC: [u8; 8] = *b"VALHILJ\0";
 /// The format version this valhil writes and reads.
-pub const FORMAT_VERSION: u16 = 4;
+pub const FORMAT_VERSION: u16 = 5;
 /// Header flag: the writer closed the journal.
 pub const FLAG_CLOSED: u16 = 1;
 /// Header flag: records were dropped because the ring was full.
@@ -126,8 +127,8 @@ pub const RUN_DIR_ENV: &str = "VALHIL_RUN_DIR";
 pub const INCARNATION_ENV: &str = "VALHIL_NODE_INCARNATION";
 
 /// The fixed part of the header: magic, version, flags, length, records, dropped, incarnation,
-/// start, end, secret.
-const FIXED_HEADER: usize = 8 + 2 + 2 + 4 + 8 + 8 + 8 + 8 + 8 + 9;
+/// start, end, run start, secret.
+const FIXED_HEADER: usize = 8 + 2 + 2 + 4 + 8 + 8 + 8 + 8 + 8 + 8 + 9;
 
 /// What can be wrong with a journal; each names the file.
 #[derive(Debug, thiserror::Error)]
@@ -202,6 +203,9 @@ pub struct JournalHeader {
     pub start_ns: u64,
     /// The last record's tick time (`wake_ns`); 0 until the journal is closed.
     pub end_ns: u64,
+    /// The run's start the plant counts its `[[faults]]` from (`CLOCK_MONOTONIC` ns); 0 for
+    /// the other nodes, and for a plant not started by `valhil run`.
+    pub run_start_ns: u64,
     /// The secret of the actuators' command guard ([`crate::supervision::CommandGuard`]);
     /// `None` for the other nodes, and for actuators not started by `valhil run`.
     pub command_secret: Option<u64>,
@@ -224,6 +228,7 @@ impl JournalHeader {
             incarnation,
             start_ns: 0,
             end_ns: 0,
+            run_start_ns: 0,
             command_secret: None,
             valhil_version: VALHIL_VERSION.to_string(),
             node: node.to_string(),
@@ -277,6 +282,7 @@ impl JournalHeader {
         out.extend_from_slice(&self.incarnation.to_le_bytes());
         out.extend_from_slice(&self.start_ns.to_le_bytes());
         out.extend_from_slice(&self.end_ns.to_le_bytes());
+        out.extend_from_slice(&self.run_start_ns.to_le_bytes());
         out.push(u8::from(self.command_secret.is_some()));
         out.extend_from_slice(&self.command_secret.unwrap_or(0).to_le_bytes());
         for s in [&self.valhil_version, &self.node] {
@@ -318,10 +324,10 @@ impl JournalHeader {
         let version = u16_at(8);
         let flags = u16_at(10);
         let len = u32::from_le_bytes(bytes[12..16].try_into().unwrap_or_default()) as usize;
-        let fixed = if version >= 4 {
-            FIXED_HEADER
-        } else {
-            FIXED_HEADER - 25
+        let fixed = match version {
+            0..=3 => FIXED_HEADER - 33,
+            4 => FIXED_HEADER - 8,
+            _ => FIXED_HEADER,
         };
         if len < fixed + 14 || len > bytes.len() {
             return Err(bad(format!(
@@ -343,16 +349,20 @@ impl JournalHeader {
         let records = u64::get(&mut r).ok_or_else(short)?;
         let dropped = u64::get(&mut r).ok_or_else(short)?;
         let incarnation = u64::get(&mut r).ok_or_else(short)?;
-        // Before version 4 the texts followed: read on to the writer's version to name it.
-        let (start_ns, end_ns, command_secret) = if version >= 4 {
-            let start_ns = u64::get(&mut r).ok_or_else(short)?;
-            let end_ns = u64::get(&mut r).ok_or_else(short)?;
+        // Older versions have fewer fields before the texts: read on to the writer's version,
+        // to name it.
+        let mut times = [0u64; 3];
+        let mut command_secret = None;
+        if version >= 4 {
+            let n = if version == 4 { 2 } else { 3 };
+            for t in times.iter_mut().take(n) {
+                *t = u64::get(&mut r).ok_or_else(short)?;
+            }
             let present = u8::get(&mut r).ok_or_else(short)?;
             let secret = u64::get(&mut r).ok_or_else(short)?;
-            (start_ns, end_ns, (present != 0).then_some(secret))
-        } else {
-            (0, 0, None)
-        };
+            command_secret = (present != 0).then_some(secret);
+        }
+        let [start_ns, end_ns, run_start_ns] = times;
         let mut text = |wide: bool| -> Result<String, JournalError> {
             let n = if wide {
                 u32::get(&mut r).ok_or_else(short)? as usize
@@ -384,6 +394,7 @@ impl JournalHeader {
                 incarnation,
                 start_ns,
                 end_ns,
+                run_start_ns,
                 command_secret,
                 valhil_version,
                 node,
@@ -769,6 +780,8 @@ pub type Journal = NodeJournal<ControlRecord>;
 pub type ActuatorsJournal = NodeJournal<ActuatorsRecord>;
 /// A sensors node's journal.
 pub type SensorsJournal = NodeJournal<SensorsRecord>;
+/// A plant node's journal.
+pub type PlantJournal = NodeJournal<PlantRecord>;
 
 impl<R: Record> NodeJournal<R> {
     /// When the node started: the header's `start_ns`, or, when the writer never closed the

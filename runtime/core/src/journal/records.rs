@@ -1,5 +1,6 @@
-//! The records of the nodes that talk to devices: the actuators (ESCs on the bus, Tic boards)
-//! and the sensors (AHRS and GNSS on the bus). Besides the tick, the stream inputs and the
+//! The records of the nodes that talk to devices: the actuators (ESCs on the bus, Tic boards),
+//! the sensors (AHRS and GNSS on the bus) and the plant (its emulated ESCs and sensors on two
+//! bus participants, its emulated Tic boards on a pty). Besides the tick, the stream inputs and the
 //! stream outputs, such a record holds the tick's [`DeviceTape`]: everything the node's devices
 //! gave it (the frames it received, with their stamps; the Tic boards' snapshot; the send time
 //! the bus reported) and everything it gave them (the frames it sent, the arm targets). The
@@ -13,17 +14,20 @@
 //! |---|---|
 //! | actuators | tick, `vec` operator commands, `opt` command, `opt` state, `opt` param, tape, feedback |
 //! | sensors | tick, tape, `opt` state estimate |
+//! | plant | tick, `vec` live fault commands, the ESC participant's tape, the sensor participant's tape, the serial tape, truth |
 //!
 //! and a tape is: `vec` frames received before the tick (a triggered loop's wait), `vec`
 //! frames received in the tick, `opt` last send time, `opt` Tic snapshot, `vec` frames sent,
-//! `opt` arm targets (m).
+//! `opt` arm targets (m); a serial tape is the bytes read from the pty, then the bytes written
+//! to it (each a `vec`).
 
 use valhil_drivers::can::{CanFrame, TimestampedFrame};
 
 use super::codec::{Fields, Reader, get_vec, put_vec};
 use super::{Record, get_opt, put_opt};
 use crate::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, OperatorCommand, ParamChange, StateEstimate,
+    ActuatorCommand, ActuatorFeedback, FaultCommand, OperatorCommand, ParamChange, PlantTruth,
+    StateEstimate,
 };
 use crate::nodes::NodeName;
 use crate::nodes::actuators::ActuatorsInput;
@@ -103,20 +107,23 @@ impl DeviceTape {
     }
 
     /// Calls `f` with each scalar of the tape's outputs (the frames sent and the arm targets),
-    /// named under `tx` and `tic_targets_m`; the count of frames comes first, so that a
-    /// different number of frames is the first difference reported.
-    pub fn visit_outputs(&self, f: &mut dyn FnMut(&str, super::codec::Scalar)) {
+    /// named under `<prefix>tx` and `<prefix>tic_targets_m`; the count of frames comes first,
+    /// so that a different number of frames is the first difference reported.
+    pub fn visit_outputs(&self, prefix: &str, f: &mut dyn FnMut(&str, super::codec::Scalar)) {
         use super::codec::Scalar;
-        f("tx.frames", Scalar::Int(self.tx.len() as u64));
+        f(
+            &format!("{prefix}tx.frames"),
+            Scalar::Int(self.tx.len() as u64),
+        );
         for (i, fr) in self.tx.iter().enumerate() {
-            fr.visit(&format!("tx[{i}]"), f);
+            fr.visit(&format!("{prefix}tx[{i}]"), f);
         }
         f(
-            "tic_targets_m.set",
+            &format!("{prefix}tic_targets_m.set"),
             Scalar::Int(u64::from(self.tic_targets_m.is_some())),
         );
         if let Some(t) = &self.tic_targets_m {
-            t.visit("tic_targets_m", f);
+            t.visit(&format!("{prefix}tic_targets_m"), f);
         }
     }
 }
@@ -242,6 +249,123 @@ impl Record for SensorsRecord {
         let output = get_opt::<StateEstimate>(&mut r, "output `state`")?;
         no_leftover(&r)?;
         Ok(Self { tick, tape, output })
+    }
+
+    fn tick(&self) -> &Tick {
+        &self.tick
+    }
+}
+
+/// The bytes a node's pty carried in one tick (the plant's emulated Tic boards).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SerialTape {
+    /// Bytes read from the pty (the actuators' requests).
+    pub rx: Vec<u8>,
+    /// Bytes written to it (the boards' replies; an output).
+    pub tx: Vec<u8>,
+}
+
+impl SerialTape {
+    /// Empties the tape for the next tick.
+    pub fn clear(&mut self) {
+        self.rx.clear();
+        self.tx.clear();
+    }
+
+    fn encode(&self, out: &mut Vec<u8>) {
+        put_vec(&self.rx, out);
+        put_vec(&self.tx, out);
+    }
+
+    fn decode(r: &mut Reader<'_>) -> Result<Self, String> {
+        Ok(Self {
+            rx: get_vec(r, "serial bytes read")?,
+            tx: get_vec(r, "serial bytes written")?,
+        })
+    }
+
+    /// Calls `f` with the bytes written: their count, then each (`tic_tx[i]`).
+    pub fn visit_outputs(&self, f: &mut dyn FnMut(&str, super::codec::Scalar)) {
+        f(
+            "tic_tx.bytes",
+            super::codec::Scalar::Int(self.tx.len() as u64),
+        );
+        for (i, b) in self.tx.iter().enumerate() {
+            b.visit(&format!("tic_tx[{i}]"), f);
+        }
+    }
+}
+
+/// One tick of the plant node: the tick, the live faults it read, the tapes of its two bus
+/// participants and of its Tic pty, and the truth it published.
+#[derive(Debug, Clone)]
+pub struct PlantRecord {
+    /// The tick.
+    pub tick: Tick,
+    /// The live fault commands it read (`faults`).
+    pub input: Vec<FaultCommand>,
+    /// The emulated ESCs' participant.
+    pub esc: DeviceTape,
+    /// The emulated AHRS's and GNSS's participant.
+    pub sensor: DeviceTape,
+    /// The emulated Tic boards' pty.
+    pub serial: SerialTape,
+    /// What it published on `truth`.
+    pub output: PlantTruth,
+}
+
+impl PlantRecord {
+    /// Appends the payload of a record of these parts.
+    pub fn encode_parts(
+        tick: &Tick,
+        input: &[FaultCommand],
+        esc: &DeviceTape,
+        sensor: &DeviceTape,
+        serial: &SerialTape,
+        output: &PlantTruth,
+        out: &mut Vec<u8>,
+    ) {
+        tick.put(out);
+        put_vec(input, out);
+        esc.encode(out);
+        sensor.encode(out);
+        serial.encode(out);
+        output.put(out);
+    }
+}
+
+impl Record for PlantRecord {
+    const NODE: NodeName = NodeName::Plant;
+
+    fn encode(&self, out: &mut Vec<u8>) {
+        Self::encode_parts(
+            &self.tick,
+            &self.input,
+            &self.esc,
+            &self.sensor,
+            &self.serial,
+            &self.output,
+            out,
+        );
+    }
+
+    fn decode(payload: &[u8]) -> Result<Self, String> {
+        let mut r = Reader::new(payload);
+        let tick = Tick::get(&mut r).ok_or("the tick runs past the record's end")?;
+        let input = get_vec::<FaultCommand>(&mut r, "input `faults`")?;
+        let esc = DeviceTape::decode(&mut r)?;
+        let sensor = DeviceTape::decode(&mut r)?;
+        let serial = SerialTape::decode(&mut r)?;
+        let output = PlantTruth::get(&mut r).ok_or("output `truth` runs past the record's end")?;
+        no_leftover(&r)?;
+        Ok(Self {
+            tick,
+            input,
+            esc,
+            sensor,
+            serial,
+            output,
+        })
     }
 
     fn tick(&self) -> &Tick {

@@ -3,10 +3,11 @@
 //! one, bit for bit. The replay is open loop: the inputs stay as recorded whatever the
 //! replayed node commands.
 //!
-//! The actuators and the sensors are built on test doubles of their devices ([`ReplayBus`],
-//! [`ReplayTics`]) that give the node, tick by tick, what its devices gave it when it was
-//! recorded (the frames received and their stamps, the bus's send time, the Tic boards'
-//! snapshot) and keep what it sends, which is compared with the recorded frames and targets.
+//! The actuators, the sensors and the plant are built on test doubles of their devices
+//! ([`ReplayBus`], [`ReplayTics`], [`ReplayTicBoards`]) that give the node, tick by tick, what
+//! its devices gave it when it was recorded (the frames received and their stamps, the bus's
+//! send time, the Tic boards' snapshot, the bytes read from the pty) and keep what it sends,
+//! which is compared with the recorded frames, targets and bytes.
 
 use std::cell::RefCell;
 use std::collections::{HashMap, VecDeque};
@@ -17,12 +18,16 @@ use anyhow::{Context, Result};
 use valhil_drivers::can::{BusStats, CanBus, CanError, CanFrame, TimestampedFrame};
 
 use super::codec::{Fields, Scalar};
-use super::{ActuatorsJournal, ControlRecord, DeviceTape, Journal, NodeJournal, SensorsJournal};
+use super::{
+    ActuatorsJournal, ControlRecord, DeviceTape, Journal, NodeJournal, PlantJournal,
+    SensorsJournal, SerialTape,
+};
 use crate::config::Config;
 use crate::nodes::Node;
 use crate::nodes::actuators::tic::{TicLink, TicSnapshot};
 use crate::nodes::actuators::{ActuatorsDevices, ActuatorsNode};
 use crate::nodes::control::{ControlIdentity, ControlNode, ControlOutput};
+use crate::nodes::plant::{ArmBoards, PlantDevices, PlantNode};
 use crate::nodes::sensors::SensorsNode;
 use crate::supervision::CommandGuard;
 
@@ -417,7 +422,7 @@ impl TicLink for ReplayTics {
 }
 
 fn tape_outputs(tape: &DeviceTape, v: &mut Scalars) {
-    tape.visit_outputs(&mut |n, s| v.push((n.to_string(), s)));
+    tape.visit_outputs("", &mut |n, s| v.push((n.to_string(), s)));
 }
 
 /// Replays `j`'s records on an actuators node built from `cfg` on [`ReplayBus`] and
@@ -496,4 +501,113 @@ pub fn replay_sensors(j: &SensorsJournal, cfg: &Config) -> Result<ReplayReport> 
         );
     }
     Ok(cmp.finish())
+}
+
+/// The replay's emulated Tic boards of the plant: boards of their own, served the bytes the
+/// plant's pty read in the tick; their answers are kept for the comparison.
+pub struct ReplayTicBoards {
+    bus: valhil_drivers::emulated::tic::TicBus,
+    tic: crate::config::TicConfig,
+    io: Rc<RefCell<SerialTape>>,
+}
+
+impl ArmBoards for ReplayTicBoards {
+    /// What [`valhil_drivers::emulated::tic::TicPtyEmulator::service`] does with the bytes
+    /// it read: advance the boards, then execute and answer.
+    fn serve(&mut self, since_start_ns: u64) -> Result<()> {
+        self.bus.advance_to_ns(since_start_ns);
+        let mut io = self.io.borrow_mut();
+        if !io.rx.is_empty() {
+            let out = self.bus.receive(&io.rx);
+            io.tx.extend_from_slice(&out);
+        }
+        Ok(())
+    }
+
+    fn arm_m(&self, i: usize) -> Option<f64> {
+        crate::nodes::plant::board_arm_m(&self.bus, &self.tic, i)
+    }
+
+    fn set_fault(
+        &mut self,
+        i: usize,
+        fault: Option<valhil_drivers::emulated::tic::TicFault>,
+    ) -> Result<()> {
+        crate::nodes::plant::set_board_fault(&mut self.bus, &self.tic, i, fault)
+    }
+}
+
+/// Replays `j`'s records on a plant node built from `cfg` (whose `[[faults]]` are the list the
+/// recorded plant flew) on two [`ReplayBus`]es and, when the arms are emulated, a
+/// [`ReplayTicBoards`]: compares the truth, the frames each participant sent and the bytes the
+/// boards answered.
+pub fn replay_plant(j: &PlantJournal, cfg: &Config) -> Result<ReplayReport> {
+    let esc = Rc::new(RefCell::new(ReplayIo::default()));
+    let sensor = Rc::new(RefCell::new(ReplayIo::default()));
+    let serial = Rc::new(RefCell::new(SerialTape::default()));
+    let arms = cfg
+        .run
+        .tic
+        .ports
+        .iter()
+        .any(|p| p == "emulated")
+        .then(|| ReplayTicBoards {
+            bus: crate::nodes::plant::emulated_tic_bus(),
+            tic: cfg.run.tic.clone(),
+            io: serial.clone(),
+        });
+    let devices = PlantDevices {
+        esc_bus: ReplayBus(esc.clone()),
+        sensor_bus: ReplayBus(sensor.clone()),
+        arms,
+        run_start_ns: (j.header.run_start_ns != 0).then_some(j.header.run_start_ns),
+    };
+    let mut node = PlantNode::new(cfg, devices).context("building the plant node")?;
+    let mut events = Vec::new();
+    if !j.records.is_empty() {
+        node.start(j.start_ns(), &mut events)?;
+    }
+    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns));
+    let outputs = |truth: &crate::ipc::samples::PlantTruth,
+                   esc: &DeviceTape,
+                   sensor: &DeviceTape,
+                   serial: &SerialTape| {
+        let mut v = Vec::with_capacity(96);
+        truth.visit("truth", &mut |n, x| v.push((n.to_string(), x)));
+        esc.visit_outputs("esc.", &mut |n, x| v.push((n.to_string(), x)));
+        sensor.visit_outputs("sensor.", &mut |n, x| v.push((n.to_string(), x)));
+        serial.visit_outputs(&mut |n, x| v.push((n.to_string(), x)));
+        v
+    };
+    let (mut crashed, mut airborne) = (Mark::new("crashed"), Mark::new("airborne"));
+    for (i, rec) in j.records.iter().enumerate() {
+        esc.borrow_mut().load(&rec.esc, &rec.esc.rx);
+        sensor.borrow_mut().load(&rec.sensor, &rec.sensor.rx);
+        {
+            let mut s = serial.borrow_mut();
+            s.rx.clone_from(&rec.serial.rx);
+            s.tx.clear();
+        }
+        let out = node
+            .tick(&rec.tick, rec.input.clone(), &mut events)
+            .with_context(|| format!("replaying record {i} (tick {})", rec.tick.index))?;
+        let a = outputs(&rec.output, &rec.esc, &rec.sensor, &rec.serial);
+        let b = outputs(
+            &out,
+            &esc.borrow().outputs(),
+            &sensor.borrow().outputs(),
+            &serial.borrow(),
+        );
+        cmp.tick(i, &rec.tick, Some(&a), Some(&b));
+        airborne.see(
+            i,
+            &rec.tick,
+            rec.output.airborne_once != 0,
+            out.airborne_once != 0,
+        );
+        crashed.see(i, &rec.tick, rec.output.crashed != 0, out.crashed != 0);
+    }
+    let mut r = cmp.finish();
+    r.marks = vec![airborne, crashed];
+    Ok(r)
 }

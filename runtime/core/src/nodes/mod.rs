@@ -497,6 +497,25 @@ impl NodeContext {
         ring_records: usize,
         record_bytes: usize,
     ) -> Result<Option<crate::journal::JournalWriter>> {
+        self.open_journal_with(
+            cfg,
+            incarnation,
+            |h| h.command_secret = command_secret,
+            ring_records,
+            record_bytes,
+        )
+    }
+
+    /// Like [`open_journal`](Self::open_journal), with the header completed by `header` (the
+    /// plant's run start, say).
+    pub fn open_journal_with(
+        &mut self,
+        cfg: &Config,
+        incarnation: u64,
+        header: impl FnOnce(&mut crate::journal::JournalHeader),
+        ring_records: usize,
+        record_bytes: usize,
+    ) -> Result<Option<crate::journal::JournalWriter>> {
         if !self.cfg.run.journal {
             return Ok(None);
         }
@@ -507,11 +526,10 @@ impl NodeContext {
                 format!("creating {} (config key run.journal)", parent.display())
             })?;
         }
-        let mut header = crate::journal::JournalHeader::new(self.name.name(), incarnation, cfg)?;
-        header.command_secret = command_secret;
-        let w =
-            crate::journal::JournalWriter::create_sized(&path, header, ring_records, record_bytes)
-                .context("config key run.journal")?;
+        let mut h = crate::journal::JournalHeader::new(self.name.name(), incarnation, cfg)?;
+        header(&mut h);
+        let w = crate::journal::JournalWriter::create_sized(&path, h, ring_records, record_bytes)
+            .context("config key run.journal")?;
         self.event(
             EventLevel::Info,
             EventCode::NodeStart,

@@ -4,7 +4,9 @@
 //! `plant.sensors.*` (noise per channel, delay, seed) that the in-process experiments fly
 //! with, its generator state held in the node's plant.
 
+use std::cell::RefCell;
 use std::io::Write;
+use std::rc::Rc;
 
 use anyhow::{Context, Result};
 use nalgebra::Vector3;
@@ -24,6 +26,8 @@ use crate::config::{Config, TicConfig};
 use crate::faults::{FaultSchedule, Transition, run_faults, run_time_s};
 use crate::ipc::samples::{EventCode, EventLevel, FaultAction, FaultCommand, PlantTruth};
 use crate::ipc::services::{SamplePublisher, SampleSubscriber, Stream};
+use crate::journal::{JournalWriter, PlantRecord, SerialTape};
+use crate::nodes::tape::{Tape, TapedBus};
 use crate::nodes::{EventSink, Node, NodeContext, NodeName, Ports, ProcessBus, run_mass_kg};
 use crate::rtloop::Tick;
 
@@ -42,22 +46,65 @@ pub trait ArmBoards {
     }
 }
 
+/// The four emulated Tic boards the plant plays (on a pty in a process, on recorded bytes in a
+/// replay).
+pub fn emulated_tic_bus() -> TicBus {
+    TicBus::with_devices(4, EmulatedTicConfig::default())
+}
+
+/// Where arm `i` (0..4) is on `bus` under `tic` (m): where the board's motor physically is (a
+/// reset that loses the board's position counter does not move it).
+pub fn board_arm_m(bus: &TicBus, tic: &TicConfig, i: usize) -> Option<f64> {
+    let d = *tic.device_numbers.get(i)?;
+    let steps = bus.board(d)?.physical_position();
+    Some((steps - f64::from(tic.zero_offset_steps)) / tic.steps_per_m)
+}
+
+/// Starts (`Some`) or ends (`None`) a fault of arm `i`'s board on `bus`.
+pub fn set_board_fault(
+    bus: &mut TicBus,
+    tic: &TicConfig,
+    i: usize,
+    fault: Option<TicFault>,
+) -> Result<()> {
+    let d = *tic
+        .device_numbers
+        .get(i)
+        .with_context(|| format!("arm {}: no Tic device number", i + 1))?;
+    anyhow::ensure!(
+        bus.set_fault(d, fault),
+        "arm {}: no emulated Tic board with device number {d}",
+        i + 1
+    );
+    Ok(())
+}
+
 /// The emulated Tic boards on a pty (all four on one line), as `valhil run` wires them: the
-/// actuators node talks to [`PtyTicBoards::slave_path`].
+/// actuators node talks to [`PtyTicBoards::slave_path`]. With a tape, each tick's pty traffic
+/// lands on it (for the plant's journal).
 pub struct PtyTicBoards {
     emu: TicPtyEmulator,
     tic: TicConfig,
+    tape: Option<Rc<RefCell<SerialTape>>>,
 }
 
 impl PtyTicBoards {
     /// Four emulated boards behind a new pty.
     pub fn new(tic: &TicConfig) -> Result<Self> {
-        let emu = TicPtyEmulator::new(TicBus::with_devices(4, EmulatedTicConfig::default()))
+        let emu = TicPtyEmulator::new(emulated_tic_bus())
             .context("creating the emulated Tic boards' pty")?;
         Ok(Self {
             emu,
             tic: tic.clone(),
+            tape: None,
         })
+    }
+
+    /// The boards, with their pty traffic recorded on `tape`.
+    pub fn taped(mut self, tape: Rc<RefCell<SerialTape>>) -> Self {
+        self.emu.record_io(true);
+        self.tape = Some(tape);
+        self
     }
 
     /// The pty the actuators node opens.
@@ -70,31 +117,22 @@ impl ArmBoards for PtyTicBoards {
     fn serve(&mut self, since_start_ns: u64) -> Result<()> {
         self.emu
             .poll(since_start_ns)
-            .map(|_| ())
-            .context("serving the Tic pty")
+            .context("serving the Tic pty")?;
+        if let Some(t) = &self.tape {
+            let (rx, tx) = self.emu.last_io();
+            let mut t = t.borrow_mut();
+            t.rx.extend_from_slice(rx);
+            t.tx.extend_from_slice(tx);
+        }
+        Ok(())
     }
 
-    /// The arm is where the board's motor physically is: a reset that loses the board's
-    /// position counter does not move it.
     fn arm_m(&self, i: usize) -> Option<f64> {
-        let t = &self.tic;
-        let d = *t.device_numbers.get(i)?;
-        let steps = self.emu.bus().board(d)?.physical_position();
-        Some((steps - f64::from(t.zero_offset_steps)) / t.steps_per_m)
+        board_arm_m(self.emu.bus(), &self.tic, i)
     }
 
     fn set_fault(&mut self, i: usize, fault: Option<TicFault>) -> Result<()> {
-        let d = *self
-            .tic
-            .device_numbers
-            .get(i)
-            .with_context(|| format!("arm {}: no Tic device number", i + 1))?;
-        anyhow::ensure!(
-            self.emu.bus_mut().set_fault(d, fault),
-            "arm {}: no emulated Tic board with device number {d}",
-            i + 1
-        );
-        Ok(())
+        set_board_fault(self.emu.bus_mut(), &self.tic, i, fault)
     }
 }
 
@@ -523,36 +561,92 @@ fn measured(plant: &Plant, now_ns: u64) -> (SensorTruth, u64) {
     (truth, now_ns.saturating_sub(age_ns))
 }
 
-/// The plant node's streams: it publishes `truth` and reads `faults`.
+/// The plant node's journal: the writer and the tapes of its two bus participants and its pty.
+struct PlantJournalPorts {
+    writer: JournalWriter,
+    esc: Tape,
+    sensor: Tape,
+    serial: Rc<RefCell<SerialTape>>,
+    last_input: Vec<FaultCommand>,
+}
+
+/// The plant node's streams: it publishes `truth` and reads `faults`. With `run.journal`, it
+/// also journals every tick, with the tapes of its bus participants and its Tic pty (see
+/// [`crate::journal::records`]).
 pub struct PlantPorts {
     truth: SamplePublisher<PlantTruth>,
     faults: SampleSubscriber<FaultCommand>,
+    journal: Option<PlantJournalPorts>,
 }
 
 impl<B: CanBus, A: ArmBoards> Ports<PlantNode<B, A>> for PlantPorts {
     fn read(&mut self) -> Vec<FaultCommand> {
         let mut v = Vec::new();
         let _ = self.faults.drain(|c| v.push(*c));
+        if let Some(j) = &mut self.journal {
+            j.esc.borrow_mut().begin_tick();
+            j.sensor.borrow_mut().begin_tick();
+            j.last_input.clone_from(&v);
+        }
         v
     }
 
     fn write(&mut self, output: &PlantTruth) {
         let _ = self.truth.publish_stamped(*output);
     }
+
+    fn started(&mut self, now_ns: u64) {
+        if let Some(j) = &self.journal {
+            j.writer.set_start_ns(now_ns);
+        }
+    }
+
+    fn after_tick(&mut self, tick: &Tick, output: &PlantTruth) {
+        if let Some(j) = &self.journal {
+            let (mut esc, mut sensor, mut serial) = (
+                j.esc.borrow_mut(),
+                j.sensor.borrow_mut(),
+                j.serial.borrow_mut(),
+            );
+            j.writer.push_with(tick, |out| {
+                PlantRecord::encode_parts(tick, &j.last_input, &esc, &sensor, &serial, output, out)
+            });
+            esc.clear();
+            sensor.clear();
+            serial.clear();
+        }
+    }
+
+    fn close(&mut self, events: &mut dyn EventSink) {
+        if let Some(j) = self.journal.take() {
+            crate::nodes::close_journal(j.writer, events);
+        }
+    }
 }
 
-/// The plant node of a process: on two bus participants, with the Tic boards on a pty.
-pub type ProcessPlant = PlantNode<ProcessBus, PtyTicBoards>;
+/// The plant node of a process: on two bus participants, with the Tic boards on a pty, all
+/// taped when the node journals.
+pub type ProcessPlant = PlantNode<TapedBus<ProcessBus>, PtyTicBoards>;
+
+/// The ring of the plant's journal: 4 s of ticks at 1 kHz.
+const JOURNAL_RING_RECORDS: usize = 4096;
 
 /// Opens the plant node's two bus participants, its Tic pty (its path printed on stdout as
-/// `tic-pty <path>` for `valhil run`) and its stream (for [`crate::nodes::run`]).
+/// `tic-pty <path>` for `valhil run`), its stream and, with `run.journal`, its journal (for
+/// [`crate::nodes::run`]).
 pub fn open(ctx: &mut NodeContext) -> Result<(ProcessPlant, PlantPorts)> {
     require_simulated_plant(&ctx.cfg)?;
-    let esc_bus = ctx.bus()?;
-    let sensor_bus = ctx.bus()?;
+    let journaling = ctx.cfg.run.journal;
+    let tapes = journaling.then(|| (Tape::default(), Tape::default()));
+    let serial = journaling.then(|| Rc::new(RefCell::new(SerialTape::default())));
+    let esc_bus = TapedBus::new(ctx.bus()?, tapes.as_ref().map(|t| t.0.clone()));
+    let sensor_bus = TapedBus::new(ctx.bus()?, tapes.as_ref().map(|t| t.1.clone()));
     let tic = &ctx.cfg.run.tic;
     let arms = if tic.ports.iter().any(|p| p == "emulated") {
-        let boards = PtyTicBoards::new(tic)?;
+        let mut boards = PtyTicBoards::new(tic)?;
+        if let Some(s) = &serial {
+            boards = boards.taped(s.clone());
+        }
         // `valhil run` reads this line to hand the pty to the actuator node.
         println!("tic-pty {}", boards.slave_path().display());
         let _ = std::io::stdout().flush();
@@ -560,19 +654,21 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ProcessPlant, PlantPorts)> {
     } else {
         None
     };
+    let run_start_ns = crate::faults::run_start_from_env();
     let node = PlantNode::new(
         &ctx.cfg,
         PlantDevices {
             esc_bus,
             sensor_bus,
             arms,
-            run_start_ns: crate::faults::run_start_from_env(),
+            run_start_ns,
         },
     )?;
     let truth = ctx.services.publisher::<PlantTruth>(Stream::Truth)?;
     let faults = ctx.services.subscriber::<FaultCommand>(Stream::Faults)?;
     // Read after subscribing: the supervisor writes the file before it forwards an injection,
     // so each one is in the file, on the stream, or both (the schedule keeps one).
+    let mut journal_cfg = ctx.cfg.clone();
     let node = match std::env::var_os(crate::faults::RUN_FAULTS_ENV) {
         Some(path) => {
             let path = std::path::Path::new(&path);
@@ -581,9 +677,38 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ProcessPlant, PlantPorts)> {
                 crate::faults::check_applicable(&ctx.cfg, f)
                     .map_err(|why| anyhow::anyhow!("{}: faults[{i}]: {why}", path.display()))?;
             }
+            // The journal's config carries the list the node flies, so that its replay does.
+            journal_cfg.faults = faults.iter().map(Fault::to_spec).collect();
             node.with_run_faults(faults)
         }
         None => node,
     };
-    Ok((node, PlantPorts { truth, faults }))
+    let journal = match (tapes, serial) {
+        (Some((esc, sensor)), Some(serial)) => {
+            let incarnation = crate::nodes::incarnation_from_env()?;
+            ctx.open_journal_with(
+                &journal_cfg,
+                incarnation,
+                |h| h.run_start_ns = run_start_ns.unwrap_or(0),
+                JOURNAL_RING_RECORDS,
+                crate::journal::DEFAULT_RECORD_BYTES,
+            )?
+            .map(|writer| PlantJournalPorts {
+                writer,
+                esc,
+                sensor,
+                serial,
+                last_input: Vec::new(),
+            })
+        }
+        _ => None,
+    };
+    Ok((
+        node,
+        PlantPorts {
+            truth,
+            faults,
+            journal,
+        },
+    ))
 }
