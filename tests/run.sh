@@ -71,8 +71,17 @@ step "scenario library (tests/scenarios)"
 scen=$(mktemp -d /tmp/valhil-scenarios.XXXXXX)
 trap 'rm -f "$log"; rm -rf "$scen"' EXIT
 # One at a time: two runs side by side on 2 cores starved a loop past the 50 ms watchdog.
-"$CARGO_TARGET_DIR/debug/valhil" test tests/scenarios --junit "$scen/scenarios.xml" --out "$scen/runs" \
-    2>"$scen/progress.log" | tee -a "$log"
+if ! "$CARGO_TARGET_DIR/debug/valhil" test tests/scenarios --junit "$scen/scenarios.xml" --out "$scen/runs" \
+    2>"$scen/progress.log" | tee -a "$log"; then
+    # Keep what a failed verdict needs to be understood: every scenario's run folder (config,
+    # summary, logs) and the runs' stderr, here and, on CI where the folder is lost, in the log.
+    kept=${VALHIL_CACHE:-$HOME/.cache/valhil}/failed-scenarios/$(date -u +%Y%m%dT%H%M%SZ)
+    mkdir -p "$kept" && cp -r "$scen"/. "$kept"/
+    echo "--- the scenario runs' stderr (last 200 lines of $kept/progress.log) ---" >&2
+    tail -n 200 "$scen/progress.log" >&2
+    echo "scenario library failed: its run folders and progress log are kept in $kept" >&2
+    exit 1
+fi
 
 step "viewer smoke test (tests/viewer)"
 viewer=$(mktemp -d /tmp/valhil-viewer-smoke.XXXXXX)
