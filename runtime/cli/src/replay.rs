@@ -1,67 +1,11 @@
 //! `valhil replay`: re-executes a journaled node's step logic on its recorded inputs and
 //! compares its outputs with the recorded ones, bit for bit. Every node is journaled: the
-//! plant, the sensors, control and the actuators.
-
-use std::path::PathBuf;
+//! plant, the sensors, control and the actuators. With `--rrd`, `valhil-logger replay` (which
+//! links Rerun, unlike `valhil`) writes the recorded and replayed outputs side by side.
 
 use anyhow::{Context, Result};
-use clap::Args;
-use valhil_core::config::Config;
-use valhil_core::journal::replay::{
-    ReplayReport, journal_config, replay_actuators, replay_control, replay_plant, replay_sensors,
-    with_set,
-};
-use valhil_core::journal::{
-    ActuatorsJournal, Journal, JournalHeader, NodeJournal, PlantJournal, SensorsJournal,
-    VALHIL_VERSION,
-};
-use valhil_core::nodes::NodeName;
-
-/// The options of `valhil replay`.
-#[derive(Args)]
-pub struct ReplayArgs {
-    /// Journals (`<node>-<incarnation>.journal`), or run folders holding them.
-    #[arg(required = true)]
-    journals: Vec<PathBuf>,
-    /// Replay only the journals of this node (repeatable); default: every journal given.
-    #[arg(long = "node", value_name = "NAME")]
-    nodes: Vec<NodeName>,
-    /// Replay with this config key changed (TOML value; repeatable), e.g.
-    /// `--set control.val.roll.kp=7`. Open loop: the inputs stay as recorded.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    set: Vec<String>,
-    /// Replay a journal marked incomplete (its writer never closed it, or it dropped
-    /// records) as far as its records go.
-    #[arg(long)]
-    allow_incomplete: bool,
-    /// Replay a journal written by another valhil version.
-    #[arg(long)]
-    any_version: bool,
-}
-
-fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    for p in paths {
-        if p.is_dir() {
-            let mut v: Vec<PathBuf> = std::fs::read_dir(p)
-                .with_context(|| format!("reading {}", p.display()))?
-                .flatten()
-                .map(|e| e.path())
-                .filter(|f| f.extension().is_some_and(|x| x == "journal"))
-                .collect();
-            anyhow::ensure!(
-                !v.is_empty(),
-                "{}: no *.journal in this folder (record with `valhil run --journal` or run.journal = true)",
-                p.display()
-            );
-            v.sort();
-            out.extend(v);
-        } else {
-            out.push(p.clone());
-        }
-    }
-    Ok(out)
-}
+use valhil_core::journal::replay::{ReplayReport, replay_journal};
+pub use valhil_lab::command::ReplayArgs;
 
 fn render(r: &ReplayReport, changed: bool) -> String {
     let mut s = format!(
@@ -100,91 +44,37 @@ fn render(r: &ReplayReport, changed: bool) -> String {
     s
 }
 
-/// Opens a journal of records `R`, refusing another valhil's unless `any_version`.
-fn open<R: valhil_core::journal::Record>(
-    path: &std::path::Path,
-    a: &ReplayArgs,
-) -> Result<NodeJournal<R>> {
-    let j = NodeJournal::<R>::open_with(path, a.allow_incomplete)?;
+/// Writes the overlay of `a`'s journals with `valhil-logger replay` (next to this program).
+fn write_overlay(rrd: &std::path::Path) -> Result<()> {
+    let exe = std::env::current_exe().context("finding this program's path")?;
+    let logger = exe.with_file_name("valhil-logger");
     anyhow::ensure!(
-        a.any_version || j.header.valhil_version == VALHIL_VERSION,
-        "{}: written by valhil {}, this is valhil {}: outputs may differ by design; --any-version replays it anyway",
-        path.display(),
-        j.header.valhil_version,
-        VALHIL_VERSION
+        logger.exists(),
+        "--rrd needs {} (build it with `cargo build --release -p valhil-logger`)",
+        logger.display()
     );
-    Ok(j)
-}
-
-/// The journal's config with the `--set` changes.
-fn config_of<R>(j: &NodeJournal<R>, a: &ReplayArgs) -> Result<Config> {
-    let mut cfg = journal_config(j)?;
-    for kv in &a.set {
-        let (k, v) = kv
-            .split_once('=')
-            .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
-        cfg = with_set(&cfg, k.trim(), v.trim())?;
-    }
-    Ok(cfg)
-}
-
-/// Replays the journal `path` of whichever node wrote it: its header and the report.
-fn replay_one(path: &std::path::Path, a: &ReplayArgs) -> Result<(JournalHeader, ReplayReport)> {
-    let node = JournalHeader::read(path)?.node;
-    let ctx = || format!("replaying {}", path.display());
-    match NodeName::from_key(&node) {
-        Some(NodeName::Control) => {
-            let j: Journal = open(path, a)?;
-            let r = replay_control(&j, &config_of(&j, a)?).with_context(ctx)?;
-            Ok((j.header, r))
-        }
-        Some(NodeName::Actuators) => {
-            let j: ActuatorsJournal = open(path, a)?;
-            let r = replay_actuators(&j, &config_of(&j, a)?).with_context(ctx)?;
-            Ok((j.header, r))
-        }
-        Some(NodeName::Sensors) => {
-            let j: SensorsJournal = open(path, a)?;
-            let r = replay_sensors(&j, &config_of(&j, a)?).with_context(ctx)?;
-            Ok((j.header, r))
-        }
-        Some(NodeName::Plant) => {
-            let j: PlantJournal = open(path, a)?;
-            let r = replay_plant(&j, &config_of(&j, a)?).with_context(ctx)?;
-            Ok((j.header, r))
-        }
-        None => anyhow::bail!(
-            "{}: a journal of the `{node}` node, which valhil does not know",
-            path.display()
-        ),
-    }
+    // Everything after `valhil`, starting with `replay`, goes to the logger unchanged.
+    let status = std::process::Command::new(&logger)
+        .args(std::env::args_os().skip(1))
+        .status()
+        .with_context(|| format!("running {}", logger.display()))?;
+    anyhow::ensure!(status.success(), "{} failed ({status})", logger.display());
+    println!(
+        "recorded and replayed outputs: {} (open it with `rerun {}`)",
+        rrd.display(),
+        rrd.display()
+    );
+    Ok(())
 }
 
 /// `valhil replay`: replays each journal; an error when any output differs.
 pub fn replay(a: ReplayArgs) -> Result<()> {
-    let mut files = expand(&a.journals)?;
-    if !a.nodes.is_empty() {
-        files.retain(|p| {
-            JournalHeader::read(p).map_or(true, |h| a.nodes.iter().any(|n| n.name() == h.node))
-        });
-        anyhow::ensure!(
-            !files.is_empty(),
-            "no journal of the {} node among {}",
-            a.nodes
-                .iter()
-                .map(|n| n.name())
-                .collect::<Vec<_>>()
-                .join(", "),
-            a.journals
-                .iter()
-                .map(|p| p.display().to_string())
-                .collect::<Vec<_>>()
-                .join(" ")
-        );
-    }
+    let files = a.files()?;
+    let opts = a.options(false);
     let mut differing = 0usize;
     for path in &files {
-        let (header, r) = replay_one(path, &a)?;
+        let o = replay_journal(path, &opts)?;
+        let (header, r) = (&o.header, &o.report);
         println!(
             "{} ({} node, incarnation {}, valhil {}{}):",
             path.display(),
@@ -203,12 +93,15 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
                 a.set.join(", ")
             );
         }
-        print!("{}", render(&r, !a.set.is_empty()));
+        print!("{}", render(r, !a.set.is_empty()));
         if r.is_identical() {
             println!("  identical: every output replayed bit for bit");
         } else {
             differing += 1;
         }
+    }
+    if let Some(rrd) = &a.rrd {
+        write_overlay(rrd)?;
     }
     anyhow::ensure!(
         differing == 0,

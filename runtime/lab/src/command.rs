@@ -245,3 +245,70 @@ pub fn run_experiment(a: &ExperimentArgs, rec: &dyn FlightRecorder) -> Result<Ex
     }
     Ok(out)
 }
+
+/// The arguments of `valhil replay` (here so that `valhil-logger replay`, which writes the
+/// `--rrd` overlay, parses the very same ones).
+#[derive(Args, Debug, Clone)]
+pub struct ReplayArgs {
+    /// Journals (`<node>-<incarnation>.journal`), or run folders holding them.
+    #[arg(required = true)]
+    pub journals: Vec<PathBuf>,
+    /// Replay only the journals of this node (repeatable); default: every journal given.
+    #[arg(long = "node", value_name = "NAME")]
+    pub nodes: Vec<valhil_core::nodes::NodeName>,
+    /// Replay with this config key changed (TOML value; repeatable), e.g.
+    /// `--set control.val.roll.kp=7`. Open loop: the inputs stay as recorded.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Replay a journal marked incomplete (its writer never closed it, or it dropped
+    /// records) as far as its records go.
+    #[arg(long)]
+    pub allow_incomplete: bool,
+    /// Replay a journal written by another valhil version.
+    #[arg(long)]
+    pub any_version: bool,
+    /// Also write the recorded and the replayed outputs, tick by tick, into this Rerun file
+    /// (`replay/<node>-<incarnation>/<field>/{recorded,replayed}` on the `replay_time`
+    /// timeline; written by `valhil-logger replay`).
+    #[arg(long)]
+    pub rrd: Option<PathBuf>,
+}
+
+impl ReplayArgs {
+    /// The replay options these arguments ask for (`overlay`: keep the outputs per tick).
+    pub fn options(&self, overlay: bool) -> valhil_core::journal::replay::ReplayOptions {
+        valhil_core::journal::replay::ReplayOptions {
+            set: self.set.clone(),
+            allow_incomplete: self.allow_incomplete,
+            any_version: self.any_version,
+            overlay,
+        }
+    }
+
+    /// The journals to replay: [`valhil_core::journal::replay::journal_files`] of the paths,
+    /// only `--node`'s when given (an error when none is left).
+    pub fn files(&self) -> Result<Vec<PathBuf>> {
+        let mut files = valhil_core::journal::replay::journal_files(&self.journals)?;
+        if !self.nodes.is_empty() {
+            files.retain(|p| {
+                valhil_core::journal::JournalHeader::read(p)
+                    .map_or(true, |h| self.nodes.iter().any(|n| n.name() == h.node))
+            });
+            anyhow::ensure!(
+                !files.is_empty(),
+                "no journal of the {} node among {}",
+                self.nodes
+                    .iter()
+                    .map(|n| n.name())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                self.journals
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
+        }
+        Ok(files)
+    }
+}

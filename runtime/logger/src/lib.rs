@@ -35,6 +35,7 @@
 pub mod blueprint;
 pub mod experiment;
 pub mod geometry;
+pub mod replay;
 pub mod schema;
 
 pub use blueprint::blueprint;

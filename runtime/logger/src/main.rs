@@ -2,7 +2,9 @@
 //! viewer with `--connect`). `valhil run` starts it; see the crate docs of `valhil_logger`.
 //!
 //! `valhil-logger experiment …` takes `valhil experiment`'s arguments and runs the experiments
-//! here, recording every flight (`valhil experiment … --rrd PATH` comes here).
+//! here, recording every flight (`valhil experiment … --rrd PATH` comes here); `valhil-logger
+//! replay …` takes `valhil replay`'s and writes the recorded and replayed outputs side by side
+//! (`valhil replay … --rrd PATH`).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -102,10 +104,33 @@ fn experiment(argv: Vec<std::ffi::OsString>) -> Result<()> {
     Ok(())
 }
 
+/// `valhil-logger replay …`: `valhil replay --rrd` recorded.
+#[derive(Debug, Parser)]
+#[command(name = "valhil-logger replay", version)]
+struct ReplayCli {
+    #[command(flatten)]
+    args: valhil_lab::command::ReplayArgs,
+}
+
+fn replay(argv: Vec<std::ffi::OsString>) -> Result<()> {
+    let a = ReplayCli::parse_from(argv).args;
+    let r = valhil_logger::replay::record_replay(&a)?;
+    eprintln!(
+        "valhil-logger: {} journals, {} series of recorded and replayed outputs -> {}",
+        r.journals,
+        r.series,
+        r.rrd.display()
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
     if argv.get(1).is_some_and(|a| a == "experiment") {
         return experiment(argv[1..].to_vec());
+    }
+    if argv.get(1).is_some_and(|a| a == "replay") {
+        return replay(argv[1..].to_vec());
     }
     let args = Args::parse();
     // First, before any thread exists.

@@ -523,6 +523,77 @@ fn experiment_recording_holds_both_airframes() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `valhil replay --rrd` writes each output field of a journal recorded and replayed side by
+/// side on the `replay_time` timeline: with a changed roll gain the two lines of an arm command
+/// hold a row per tick each and part (their values differ), while the replay still reports
+/// the difference (exit status 1); without a change the two lines are the same.
+#[test]
+fn replay_overlay_holds_recorded_and_replayed_commands() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("logger-replay");
+    let prefix = format!("lrp{}", std::process::id());
+    let cfg = dir.join("run.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[run]\nprefix = \"{prefix}\"\nauto_arm = true\npayload_kg = 0.0\njournal = true\n"
+        ),
+    )
+    .unwrap();
+    let bus = format!("shm:{prefix}");
+    let summary = valhil_json(
+        &[
+            "run",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--bus",
+            &bus,
+            "--duration",
+            "3",
+            "--no-logger",
+            "--json",
+        ],
+        &dir,
+    );
+    let journal = PathBuf::from(summary["run_dir"].as_str().unwrap()).join("control-1.journal");
+    let journal = journal.to_str().unwrap();
+    let entity = |side: &str| format!("replay/control-1/command/arm_m/1/{side}");
+    for (set, differs) in [(Some("control.val.roll.kp=7.5"), true), (None, false)] {
+        let rrd = dir.join(format!("overlay-{differs}.rrd"));
+        let mut args = vec!["replay", journal, "--rrd", rrd.to_str().unwrap()];
+        if let Some(kv) = set {
+            args.extend(["--set", kv]);
+        }
+        let o = valhil(&args, &dir);
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert_eq!(
+            o.status.success(),
+            !differs,
+            "{stdout}{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(
+            stdout.contains("recorded and replayed outputs: "),
+            "{stdout}"
+        );
+        rerun(&cli, &["rrd", "verify"], &rrd);
+        let (rec, rep) = (entity("recorded"), entity("replayed"));
+        let rr = dataframe_on(&cli, &rrd, "replay_time", &[&rec, &rep]);
+        println!("{rr}");
+        let rows = |e: &str| rr["queried"][e].as_u64().unwrap_or(0);
+        assert!(rows(&rec) > 100 && rows(&rep) > 100, "{rr}");
+        let range = |e: &str| rr["range"][e].clone();
+        assert_eq!(range(&rec) != range(&rep), differs, "{rr}");
+        // The rotor commands are there too.
+        assert!(
+            rr["rows"]["replay/control-1/command/rotor_speed_rad_s/0/recorded"].as_u64() > Some(0),
+            "{rr}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// `valhil bench logger --same-run` flies one run and starts and stops the logger between
 /// its phases: off then on, each phase with its control-loop windows, the logger's samples
 /// counted and none lost. (The figures themselves are the bench's to report, not asserted.)

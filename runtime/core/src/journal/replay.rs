@@ -184,6 +184,105 @@ struct FieldStat {
     max_abs: f64,
 }
 
+/// One output field over a replay: its recorded and its replayed value at each tick (NaN
+/// where a side published nothing, or no such field).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OverlaySeries {
+    /// The field (`command.rotor_speed_rad_s[2]`).
+    pub field: String,
+    /// The recorded value per tick.
+    pub recorded: Vec<f64>,
+    /// The replayed value per tick.
+    pub replayed: Vec<f64>,
+}
+
+/// The outputs of a replay next to the recorded ones, tick by tick, for a plot
+/// (`valhil replay --rrd`): every floating-point field, and every other field that differs
+/// anywhere.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Overlay {
+    /// Each tick's time since the journal's first tick (s).
+    pub t_s: Vec<f64>,
+    /// The fields, in the order they were first seen.
+    pub series: Vec<OverlaySeries>,
+}
+
+/// Where a field's series is: kept, or pending (an integer field, kept once it differs).
+#[derive(Clone, Copy)]
+enum Slot {
+    Kept(usize),
+    Pending(usize),
+}
+
+#[derive(Default)]
+struct OverlayBuilder {
+    overlay: Overlay,
+    /// Every field seen.
+    index: HashMap<String, Slot>,
+    /// Integer fields not kept (yet): their values so far, both sides.
+    pending: Vec<OverlaySeries>,
+}
+
+impl OverlayBuilder {
+    fn tick(&mut self, t_s: f64, a: Option<&Scalars>, b: Option<&Scalars>) {
+        let n = self.overlay.t_s.len();
+        self.overlay.t_s.push(t_s);
+        for s in self
+            .overlay
+            .series
+            .iter_mut()
+            .chain(self.pending.iter_mut())
+        {
+            s.recorded.push(f64::NAN);
+            s.replayed.push(f64::NAN);
+        }
+        for (recorded, list) in [(true, a), (false, b)] {
+            for (name, x) in list.into_iter().flatten() {
+                let slot = match self.index.get(name) {
+                    Some(&k) => k,
+                    None => {
+                        let series = OverlaySeries {
+                            field: name.clone(),
+                            recorded: vec![f64::NAN; n + 1],
+                            replayed: vec![f64::NAN; n + 1],
+                        };
+                        let k = if matches!(x, Scalar::Float(_)) {
+                            self.overlay.series.push(series);
+                            Slot::Kept(self.overlay.series.len() - 1)
+                        } else {
+                            self.pending.push(series);
+                            Slot::Pending(self.pending.len() - 1)
+                        };
+                        self.index.insert(name.clone(), k);
+                        k
+                    }
+                };
+                let s = match slot {
+                    Slot::Kept(k) => &mut self.overlay.series[k],
+                    Slot::Pending(k) => &mut self.pending[k],
+                };
+                let v = if recorded {
+                    &mut s.recorded
+                } else {
+                    &mut s.replayed
+                };
+                v[n] = x.value();
+            }
+        }
+    }
+
+    fn finish(self) -> Overlay {
+        let mut o = self.overlay;
+        o.series.extend(self.pending.into_iter().filter(|s| {
+            s.recorded
+                .iter()
+                .zip(&s.replayed)
+                .any(|(x, y)| x.to_bits() != y.to_bits())
+        }));
+        o
+    }
+}
+
 /// Compares replayed outputs with recorded ones, tick by tick, into a [`ReplayReport`].
 struct Comparison {
     report: ReplayReport,
@@ -191,11 +290,13 @@ struct Comparison {
     /// Fields in the order they were first seen, and where each one's statistics are.
     order: Vec<(String, FieldStat)>,
     index: HashMap<String, usize>,
+    overlay: Option<OverlayBuilder>,
 }
 
 impl Comparison {
-    fn new(t0: u64) -> Self {
+    fn new(t0: u64, overlay: bool) -> Self {
         Self {
+            overlay: overlay.then(OverlayBuilder::default),
             report: ReplayReport {
                 ticks: 0,
                 identical: 0,
@@ -233,6 +334,13 @@ impl Comparison {
         replayed: Option<&Scalars>,
     ) {
         self.report.ticks += 1;
+        if let Some(o) = &mut self.overlay {
+            o.tick(
+                tick.wake_ns.saturating_sub(self.t0) as f64 * 1e-9,
+                recorded,
+                replayed,
+            );
+        }
         let (a, b) = match (recorded, replayed) {
             (None, None) => {
                 self.report.identical += 1;
@@ -288,7 +396,8 @@ impl Comparison {
         }
     }
 
-    fn finish(mut self) -> ReplayReport {
+    fn finish(mut self) -> (ReplayReport, Option<Overlay>) {
+        let overlay = self.overlay.take().map(OverlayBuilder::finish);
         let n = self.report.compared.max(1) as f64;
         self.report.fields = self
             .order
@@ -301,7 +410,7 @@ impl Comparison {
                 max_abs: e.max_abs,
             })
             .collect();
-        self.report
+        (self.report, overlay)
     }
 }
 
@@ -309,6 +418,14 @@ impl Comparison {
 /// (its token is not journaled: the recorded token is carried over from the first recorded
 /// command, so that only the step logic is compared).
 pub fn replay_control(j: &Journal, cfg: &Config) -> Result<ReplayReport> {
+    replay_control_in(j, cfg, false).map(|r| r.0)
+}
+
+fn replay_control_in(
+    j: &Journal,
+    cfg: &Config,
+    overlay: bool,
+) -> Result<(ReplayReport, Option<Overlay>)> {
     let token = j
         .records
         .iter()
@@ -324,7 +441,7 @@ pub fn replay_control(j: &Journal, cfg: &Config) -> Result<ReplayReport> {
     if !j.records.is_empty() {
         node.start(j.start_ns(), &mut events)?;
     }
-    let mut cmp = Comparison::new(t0);
+    let mut cmp = Comparison::new(t0, overlay);
     for (i, rec) in j.records.iter().enumerate() {
         let ControlRecord {
             tick,
@@ -429,6 +546,14 @@ fn tape_outputs(tape: &DeviceTape, v: &mut Scalars) {
 /// [`ReplayTics`], with the journaled command secret: compares the feedback, the frames sent
 /// and the arm targets.
 pub fn replay_actuators(j: &ActuatorsJournal, cfg: &Config) -> Result<ReplayReport> {
+    replay_actuators_in(j, cfg, false).map(|r| r.0)
+}
+
+fn replay_actuators_in(
+    j: &ActuatorsJournal,
+    cfg: &Config,
+    overlay: bool,
+) -> Result<(ReplayReport, Option<Overlay>)> {
     let io = Rc::new(RefCell::new(ReplayIo::default()));
     let devices = ActuatorsDevices {
         bus: ReplayBus(io.clone()),
@@ -440,7 +565,7 @@ pub fn replay_actuators(j: &ActuatorsJournal, cfg: &Config) -> Result<ReplayRepo
     if !j.records.is_empty() {
         node.start(j.start_ns(), &mut events)?;
     }
-    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns));
+    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns), overlay);
     let (mut armed, mut failsafe) = (Mark::new("armed"), Mark::new("failsafe"));
     for (i, rec) in j.records.iter().enumerate() {
         io.borrow_mut().load(&rec.tape, &rec.tape.rx);
@@ -458,15 +583,23 @@ pub fn replay_actuators(j: &ActuatorsJournal, cfg: &Config) -> Result<ReplayRepo
         armed.see(i, &rec.tick, rec.output.armed != 0, out.armed != 0);
         failsafe.see(i, &rec.tick, rec.output.failsafe != 0, out.failsafe != 0);
     }
-    let mut r = cmp.finish();
+    let (mut r, o) = cmp.finish();
     r.marks = vec![armed, failsafe];
-    Ok(r)
+    Ok((r, o))
 }
 
 /// Replays `j`'s records on a sensors node built from `cfg` on a [`ReplayBus`]: the frames a
 /// triggered loop read while it waited are handed to its wait first, then the tick's to the
 /// tick; compares the state estimate and the frames sent.
 pub fn replay_sensors(j: &SensorsJournal, cfg: &Config) -> Result<ReplayReport> {
+    replay_sensors_in(j, cfg, false).map(|r| r.0)
+}
+
+fn replay_sensors_in(
+    j: &SensorsJournal,
+    cfg: &Config,
+    overlay: bool,
+) -> Result<(ReplayReport, Option<Overlay>)> {
     let io = Rc::new(RefCell::new(ReplayIo::default()));
     let mut node =
         SensorsNode::new(cfg, ReplayBus(io.clone())).context("building the sensors node")?;
@@ -474,7 +607,7 @@ pub fn replay_sensors(j: &SensorsJournal, cfg: &Config) -> Result<ReplayReport> 
     if !j.records.is_empty() {
         node.start(j.start_ns(), &mut events)?;
     }
-    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns));
+    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns), overlay);
     let state = |s: &crate::ipc::samples::StateEstimate, tape: &DeviceTape| {
         let mut v = Vec::with_capacity(32);
         s.visit("state", &mut |n, x| v.push((n.to_string(), x)));
@@ -542,6 +675,14 @@ impl ArmBoards for ReplayTicBoards {
 /// [`ReplayTicBoards`]: compares the truth, the frames each participant sent and the bytes the
 /// boards answered.
 pub fn replay_plant(j: &PlantJournal, cfg: &Config) -> Result<ReplayReport> {
+    replay_plant_in(j, cfg, false).map(|r| r.0)
+}
+
+fn replay_plant_in(
+    j: &PlantJournal,
+    cfg: &Config,
+    overlay: bool,
+) -> Result<(ReplayReport, Option<Overlay>)> {
     let esc = Rc::new(RefCell::new(ReplayIo::default()));
     let sensor = Rc::new(RefCell::new(ReplayIo::default()));
     let serial = Rc::new(RefCell::new(SerialTape::default()));
@@ -567,7 +708,7 @@ pub fn replay_plant(j: &PlantJournal, cfg: &Config) -> Result<ReplayReport> {
     if !j.records.is_empty() {
         node.start(j.start_ns(), &mut events)?;
     }
-    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns));
+    let mut cmp = Comparison::new(j.records.first().map_or(0, |r| r.tick.wake_ns), overlay);
     let outputs = |truth: &crate::ipc::samples::PlantTruth,
                    esc: &DeviceTape,
                    sensor: &DeviceTape,
@@ -607,7 +748,124 @@ pub fn replay_plant(j: &PlantJournal, cfg: &Config) -> Result<ReplayReport> {
         );
         crashed.see(i, &rec.tick, rec.output.crashed != 0, out.crashed != 0);
     }
-    let mut r = cmp.finish();
+    let (mut r, o) = cmp.finish();
     r.marks = vec![airborne, crashed];
-    Ok(r)
+    Ok((r, o))
+}
+
+/// How [`replay_journal`] replays.
+#[derive(Debug, Clone, Default)]
+pub struct ReplayOptions {
+    /// `KEY=VALUE` config changes (TOML values), applied in order ([`with_set`]).
+    pub set: Vec<String>,
+    /// Replay a journal marked incomplete as far as its records go.
+    pub allow_incomplete: bool,
+    /// Replay a journal another valhil version wrote.
+    pub any_version: bool,
+    /// Keep the recorded and replayed outputs per tick ([`Overlay`]).
+    pub overlay: bool,
+}
+
+/// What [`replay_journal`] found.
+#[derive(Debug, Clone)]
+pub struct ReplayOutcome {
+    /// The journal.
+    pub path: std::path::PathBuf,
+    /// Its header.
+    pub header: super::JournalHeader,
+    /// The comparison.
+    pub report: ReplayReport,
+    /// The outputs side by side, with [`ReplayOptions::overlay`].
+    pub overlay: Option<Overlay>,
+}
+
+/// The journals among `paths`: a journal file stands for itself, a folder for the `*.journal`
+/// files in it (sorted); a folder without one is an error naming it.
+pub fn journal_files(paths: &[std::path::PathBuf]) -> Result<Vec<std::path::PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut v: Vec<std::path::PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("reading {}", p.display()))?
+                .flatten()
+                .map(|e| e.path())
+                .filter(|f| f.extension().is_some_and(|x| x == "journal"))
+                .collect();
+            anyhow::ensure!(
+                !v.is_empty(),
+                "{}: no *.journal in this folder (record with `valhil run --journal` or run.journal = true)",
+                p.display()
+            );
+            v.sort();
+            out.extend(v);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
+fn open_checked<R: super::Record>(
+    path: &std::path::Path,
+    o: &ReplayOptions,
+) -> Result<NodeJournal<R>> {
+    let j = NodeJournal::<R>::open_with(path, o.allow_incomplete)?;
+    anyhow::ensure!(
+        o.any_version || j.header.valhil_version == super::VALHIL_VERSION,
+        "{}: written by valhil {}, this is valhil {}: outputs may differ by design; --any-version replays it anyway",
+        path.display(),
+        j.header.valhil_version,
+        super::VALHIL_VERSION
+    );
+    Ok(j)
+}
+
+fn config_with<R>(j: &NodeJournal<R>, o: &ReplayOptions) -> Result<Config> {
+    let mut cfg = journal_config(j)?;
+    for kv in &o.set {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
+        cfg = with_set(&cfg, k.trim(), v.trim())?;
+    }
+    Ok(cfg)
+}
+
+/// Replays the journal `path` of whichever node wrote it (its header says), with `o`.
+pub fn replay_journal(path: &std::path::Path, o: &ReplayOptions) -> Result<ReplayOutcome> {
+    use crate::nodes::NodeName;
+    let node = super::JournalHeader::read(path)?.node;
+    let ctx = || format!("replaying {}", path.display());
+    let (header, (report, overlay)) = match NodeName::from_key(&node) {
+        Some(NodeName::Control) => {
+            let j: Journal = open_checked(path, o)?;
+            let r = replay_control_in(&j, &config_with(&j, o)?, o.overlay).with_context(ctx)?;
+            (j.header, r)
+        }
+        Some(NodeName::Actuators) => {
+            let j: ActuatorsJournal = open_checked(path, o)?;
+            let r = replay_actuators_in(&j, &config_with(&j, o)?, o.overlay).with_context(ctx)?;
+            (j.header, r)
+        }
+        Some(NodeName::Sensors) => {
+            let j: SensorsJournal = open_checked(path, o)?;
+            let r = replay_sensors_in(&j, &config_with(&j, o)?, o.overlay).with_context(ctx)?;
+            (j.header, r)
+        }
+        Some(NodeName::Plant) => {
+            let j: PlantJournal = open_checked(path, o)?;
+            let r = replay_plant_in(&j, &config_with(&j, o)?, o.overlay).with_context(ctx)?;
+            (j.header, r)
+        }
+        None => anyhow::bail!(
+            "{}: a journal of the `{node}` node, which valhil does not know",
+            path.display()
+        ),
+    };
+    Ok(ReplayOutcome {
+        path: path.to_path_buf(),
+        header,
+        report,
+        overlay,
+    })
 }
