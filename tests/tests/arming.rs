@@ -348,6 +348,8 @@ fn thread_schedulers(pid: i32) -> Vec<(i32, i32, i32)> {
 /// `[run.realtime.control] sched_fifo_priority = 10`: the control node's loop thread runs
 /// under SCHED_FIFO 10 (read from the kernel while it runs), its start event says so, the
 /// summary's `loops.control.realtime` says so, and the nodes without the key stay SCHED_OTHER.
+/// The node's journal writer thread, which the loop thread starts, does not inherit the loop's
+/// policy: it runs SCHED_OTHER at nice 10.
 #[test]
 fn realtime_priority_is_applied_to_the_control_loop() {
     let _one = serial();
@@ -356,7 +358,9 @@ fn realtime_priority_is_applied_to_the_control_loop() {
     let cfg = dir.join("rt.toml");
     std::fs::write(
         &cfg,
-        format!("[run]\nprefix = \"{prefix}\"\n[run.realtime.control]\nsched_fifo_priority = 10\n"),
+        format!(
+            "[run]\nprefix = \"{prefix}\"\njournal = true\n[run.realtime.control]\nsched_fifo_priority = 10\n"
+        ),
     )
     .unwrap();
     let s = observer(&prefix);
@@ -378,6 +382,23 @@ fn realtime_priority_is_applied_to_the_control_loop() {
             .any(|&(tid, p, prio)| tid == control && p == libc::SCHED_FIFO && prio == 10),
         "{threads:?}"
     );
+    let writer: Vec<_> = threads
+        .iter()
+        .filter(|&&(tid, _, _)| {
+            std::fs::read_to_string(format!("/proc/{control}/task/{tid}/comm"))
+                .is_ok_and(|c| c.trim() == "valhil-journal")
+        })
+        .collect();
+    assert_eq!(writer.len(), 1, "{threads:?}");
+    let (wtid, wpolicy, _) = *writer[0];
+    assert_eq!(
+        wpolicy,
+        libc::SCHED_OTHER,
+        "the journal writer: {threads:?}"
+    );
+    // SAFETY: getpriority(2) of one thread id; no memory involved.
+    let nice = unsafe { libc::getpriority(libc::PRIO_PROCESS, wtid as libc::id_t) };
+    assert_eq!(nice, 10, "the journal writer's nice value");
     let sensors = node_pid("sensors", &prefix);
     assert!(
         thread_schedulers(sensors)

@@ -586,8 +586,26 @@ pub struct JournalWriter {
     path: PathBuf,
 }
 
-/// How long the writer thread waits for records when the ring is empty.
-const WRITER_IDLE: Duration = Duration::from_millis(5);
+/// How long the writer thread waits for records when the ring is empty: a ring holds
+/// seconds of ticks, so waking 20 times a second costs the loops least and never overflows.
+const WRITER_IDLE: Duration = Duration::from_millis(50);
+
+/// The writer thread's nice value: above the loops' 0, so that on a busy machine the
+/// scheduler runs the loops first (the ring holds seconds of ticks to catch up with).
+const WRITER_NICE: i32 = 10;
+
+/// Puts the calling thread (the writer) on the normal scheduler at [`WRITER_NICE`]: it is
+/// spawned by a loop thread that may run under `SCHED_FIFO` (`[run.realtime.<node>]`), whose
+/// policy it would otherwise inherit and compete with the loop at.
+fn lower_writer_priority() {
+    let p = libc::sched_param { sched_priority: 0 };
+    // SAFETY: sched_setscheduler(2) and setpriority(2) on the calling thread (pid 0 / who 0)
+    // with a valid sched_param; no memory is shared with the kernel beyond the call.
+    unsafe {
+        libc::sched_setscheduler(0, libc::SCHED_OTHER, &p);
+        libc::setpriority(libc::PRIO_PROCESS, 0, WRITER_NICE);
+    }
+}
 
 impl JournalWriter {
     /// Creates `path` (truncating it), writes the header and starts the writer thread, with
@@ -619,7 +637,11 @@ impl JournalWriter {
         let n = ring_records.max(1);
         let free = ArrayQueue::new(n);
         for _ in 0..n {
-            let _ = free.push(Vec::with_capacity(record_bytes));
+            // Touched now, so that the loop thread never takes the page faults of a fresh
+            // buffer (and, under mlockall, the pages are locked here).
+            let mut b = vec![0u8; record_bytes];
+            b.clear();
+            let _ = free.push(b);
         }
         let shared = Arc::new(Shared {
             filled: ArrayQueue::new(n),
@@ -632,7 +654,10 @@ impl JournalWriter {
         let s = shared.clone();
         let thread = std::thread::Builder::new()
             .name("valhil-journal".into())
-            .spawn(move || write_records(file, &s))
+            .spawn(move || {
+                lower_writer_priority();
+                write_records(file, &s)
+            })
             .map_err(io)?;
         Ok(Self {
             shared,

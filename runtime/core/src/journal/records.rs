@@ -106,6 +106,13 @@ impl DeviceTape {
         })
     }
 
+    /// Appends the encoding of the tape's outputs alone (the frames sent and the arm targets):
+    /// equal bytes, equal outputs, to the bit (the replay's fast comparison).
+    pub fn encode_outputs(&self, out: &mut Vec<u8>) {
+        put_vec(&self.tx, out);
+        put_opt(&self.tic_targets_m, out);
+    }
+
     /// Calls `f` with each scalar of the tape's outputs (the frames sent and the arm targets),
     /// named under `<prefix>tx` and `<prefix>tic_targets_m`; the count of frames comes first,
     /// so that a different number of frames is the first difference reported.

@@ -325,6 +325,30 @@ impl Comparison {
         }
     }
 
+    /// One tick, as [`tick`](Self::tick), on the outputs' encodings: equal bytes are equal
+    /// outputs to the bit (the encoding holds every bit of every field), so the named scalars
+    /// are built only when the bytes differ or the overlay needs them.
+    fn tick_encoded(
+        &mut self,
+        i: usize,
+        tick: &crate::rtloop::Tick,
+        recorded: Option<(&[u8], &dyn Fn() -> Scalars)>,
+        replayed: Option<(&[u8], &dyn Fn() -> Scalars)>,
+    ) {
+        if self.overlay.is_none()
+            && let (Some((a, _)), Some((b, _))) = (recorded, replayed)
+            && a == b
+        {
+            self.report.ticks += 1;
+            self.report.compared += 1;
+            self.report.identical += 1;
+            return;
+        }
+        let a = recorded.map(|(_, named)| named());
+        let b = replayed.map(|(_, named)| named());
+        self.tick(i, tick, a.as_ref(), b.as_ref());
+    }
+
     /// One tick: the recorded and the replayed outputs (`None`: nothing published).
     fn tick(
         &mut self,
@@ -451,11 +475,30 @@ fn replay_control_in(
         let replayed = node
             .tick(tick, *input, &mut events)
             .with_context(|| format!("replaying record {i} (tick {})", tick.index))?;
-        cmp.tick(
+        let (mut ea, mut eb) = (Vec::new(), Vec::new());
+        let enc = |o: &ControlOutput, out: &mut Vec<u8>| {
+            o.command.put(out);
+            o.setpoint.put(out);
+        };
+        if let Some(o) = output {
+            enc(o, &mut ea);
+        }
+        if let Some(o) = &replayed {
+            enc(o, &mut eb);
+        }
+        let (na, nb) = (
+            || output.as_ref().map(scalars).unwrap_or_default(),
+            || replayed.as_ref().map(scalars).unwrap_or_default(),
+        );
+        cmp.tick_encoded(
             i,
             tick,
-            output.as_ref().map(scalars).as_ref(),
-            replayed.as_ref().map(scalars).as_ref(),
+            output
+                .as_ref()
+                .map(|_| (&ea[..], &na as &dyn Fn() -> Scalars)),
+            replayed
+                .as_ref()
+                .map(|_| (&eb[..], &nb as &dyn Fn() -> Scalars)),
         );
     }
     Ok(cmp.finish())
@@ -572,14 +615,23 @@ fn replay_actuators_in(
         let out = node
             .tick(&rec.tick, rec.input.clone(), &mut events)
             .with_context(|| format!("replaying record {i} (tick {})", rec.tick.index))?;
-        let mut a = Vec::with_capacity(128);
-        rec.output
-            .visit("feedback", &mut |n, s| a.push((n.to_string(), s)));
-        tape_outputs(&rec.tape, &mut a);
-        let mut b = Vec::with_capacity(128);
-        out.visit("feedback", &mut |n, s| b.push((n.to_string(), s)));
-        tape_outputs(&io.borrow().outputs(), &mut b);
-        cmp.tick(i, &rec.tick, Some(&a), Some(&b));
+        let replayed_tape = io.borrow().outputs();
+        let named = |fb: &crate::ipc::samples::ActuatorFeedback, tape: &DeviceTape| {
+            let mut v = Vec::with_capacity(128);
+            fb.visit("feedback", &mut |n, s| v.push((n.to_string(), s)));
+            tape_outputs(tape, &mut v);
+            v
+        };
+        let enc = |fb: &crate::ipc::samples::ActuatorFeedback, tape: &DeviceTape| {
+            let mut v = Vec::with_capacity(512);
+            fb.put(&mut v);
+            tape.encode_outputs(&mut v);
+            v
+        };
+        let (ea, eb) = (enc(&rec.output, &rec.tape), enc(&out, &replayed_tape));
+        let na = || named(&rec.output, &rec.tape);
+        let nb = || named(&out, &replayed_tape);
+        cmp.tick_encoded(i, &rec.tick, Some((&ea, &na)), Some((&eb, &nb)));
         armed.see(i, &rec.tick, rec.output.armed != 0, out.armed != 0);
         failsafe.see(i, &rec.tick, rec.output.failsafe != 0, out.failsafe != 0);
     }
@@ -626,11 +678,30 @@ fn replay_sensors_in(
             .tick(&rec.tick, (), &mut events)
             .with_context(|| format!("replaying record {i} (tick {})", rec.tick.index))?;
         let replayed_tape = io.borrow().outputs();
-        cmp.tick(
+        let enc = |st: &crate::ipc::samples::StateEstimate, tape: &DeviceTape| {
+            let mut v = Vec::with_capacity(256);
+            st.put(&mut v);
+            tape.encode_outputs(&mut v);
+            v
+        };
+        let ea = rec.output.as_ref().map(|st| enc(st, &rec.tape));
+        let eb = out.as_ref().map(|st| enc(st, &replayed_tape));
+        let na = || {
+            rec.output
+                .as_ref()
+                .map(|st| state(st, &rec.tape))
+                .unwrap_or_default()
+        };
+        let nb = || {
+            out.as_ref()
+                .map(|st| state(st, &replayed_tape))
+                .unwrap_or_default()
+        };
+        cmp.tick_encoded(
             i,
             &rec.tick,
-            rec.output.as_ref().map(|s| state(s, &rec.tape)).as_ref(),
-            out.as_ref().map(|s| state(s, &replayed_tape)).as_ref(),
+            ea.as_deref().map(|e| (e, &na as &dyn Fn() -> Scalars)),
+            eb.as_deref().map(|e| (e, &nb as &dyn Fn() -> Scalars)),
         );
     }
     Ok(cmp.finish())
@@ -732,14 +803,24 @@ fn replay_plant_in(
         let out = node
             .tick(&rec.tick, rec.input.clone(), &mut events)
             .with_context(|| format!("replaying record {i} (tick {})", rec.tick.index))?;
-        let a = outputs(&rec.output, &rec.esc, &rec.sensor, &rec.serial);
-        let b = outputs(
-            &out,
-            &esc.borrow().outputs(),
-            &sensor.borrow().outputs(),
-            &serial.borrow(),
-        );
-        cmp.tick(i, &rec.tick, Some(&a), Some(&b));
+        let (esc_out, sensor_out) = (esc.borrow().outputs(), sensor.borrow().outputs());
+        let serial_out = serial.borrow().clone();
+        let enc = |truth: &crate::ipc::samples::PlantTruth,
+                   esc: &DeviceTape,
+                   sensor: &DeviceTape,
+                   serial: &SerialTape| {
+            let mut v = Vec::with_capacity(512);
+            truth.put(&mut v);
+            esc.encode_outputs(&mut v);
+            sensor.encode_outputs(&mut v);
+            super::codec::put_vec(&serial.tx, &mut v);
+            v
+        };
+        let ea = enc(&rec.output, &rec.esc, &rec.sensor, &rec.serial);
+        let eb = enc(&out, &esc_out, &sensor_out, &serial_out);
+        let na = || outputs(&rec.output, &rec.esc, &rec.sensor, &rec.serial);
+        let nb = || outputs(&out, &esc_out, &sensor_out, &serial_out);
+        cmp.tick_encoded(i, &rec.tick, Some((&ea, &na)), Some((&eb, &nb)));
         airborne.see(
             i,
             &rec.tick,
