@@ -14,14 +14,20 @@ pub fn experiment(a: &ExperimentArgs) -> Result<()> {
         valhil_lab::command::run_experiment(a, &NoRecorder)?;
         return Ok(());
     }
+    in_logger("--rrd/--connect")
+}
+
+/// Runs this command again in `valhil-logger` (next to this program), which links Rerun:
+/// everything after `valhil` (`experiment …`, `replay …`) goes to it unchanged. `what` names
+/// the options that need it, for the error when it is missing.
+pub fn in_logger(what: &str) -> Result<()> {
     let exe = std::env::current_exe().context("finding this program's path")?;
     let logger = exe.with_file_name("valhil-logger");
     anyhow::ensure!(
         logger.exists(),
-        "--rrd/--connect need {} (build it with `cargo build --release -p valhil-logger`)",
+        "{what} need {} (build it with `cargo build --release -p valhil-logger`)",
         logger.display()
     );
-    // Everything after `valhil`, starting with `experiment`, goes to the logger unchanged.
     let status = std::process::Command::new(&logger)
         .args(std::env::args_os().skip(1))
         .status()

@@ -3,7 +3,7 @@
 //! plant, the sensors, control and the actuators. With `--rrd`, `valhil-logger replay` (which
 //! links Rerun, unlike `valhil`) writes the recorded and replayed outputs side by side.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use valhil_core::journal::replay::{ReplayReport, replay_journal};
 pub use valhil_lab::command::ReplayArgs;
 
@@ -44,21 +44,9 @@ fn render(r: &ReplayReport, changed: bool) -> String {
     s
 }
 
-/// Writes the overlay of `a`'s journals with `valhil-logger replay` (next to this program).
+/// Writes the overlay of the journals into `rrd` with `valhil-logger replay`.
 fn write_overlay(rrd: &std::path::Path) -> Result<()> {
-    let exe = std::env::current_exe().context("finding this program's path")?;
-    let logger = exe.with_file_name("valhil-logger");
-    anyhow::ensure!(
-        logger.exists(),
-        "--rrd needs {} (build it with `cargo build --release -p valhil-logger`)",
-        logger.display()
-    );
-    // Everything after `valhil`, starting with `replay`, goes to the logger unchanged.
-    let status = std::process::Command::new(&logger)
-        .args(std::env::args_os().skip(1))
-        .status()
-        .with_context(|| format!("running {}", logger.display()))?;
-    anyhow::ensure!(status.success(), "{} failed ({status})", logger.display());
+    crate::experiment::in_logger("--rrd")?;
     println!(
         "recorded and replayed outputs: {} (open it with `rerun {}`)",
         rrd.display(),

@@ -517,12 +517,7 @@ impl ControlRecord {
             }
             None => None,
         };
-        if r.remaining() != 0 {
-            return Err(format!(
-                "{} bytes left over after the output",
-                r.remaining()
-            ));
-        }
+        records::no_leftover(&r)?;
         Ok(Self {
             tick,
             input: ControlInput {

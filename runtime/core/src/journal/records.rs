@@ -135,7 +135,8 @@ impl DeviceTape {
     }
 }
 
-fn no_leftover(r: &Reader<'_>) -> Result<(), String> {
+/// An error when a record's payload goes on after its last part.
+pub(super) fn no_leftover(r: &Reader<'_>) -> Result<(), String> {
     if r.remaining() == 0 {
         Ok(())
     } else {
