@@ -1,6 +1,6 @@
 //! Live parameters of a real multi-process run (`valhil param`), observed from outside: the
-//! tool's replies and exit statuses, the run's event log on stderr, the control node's
-//! journal, a restarted control node, and `valhil replay`. The controller-level property (a
+//! tool's replies and exit statuses, the run's event log on stderr, the control and actuators
+//! nodes' journals, a restarted control node, and `valhil replay`. The controller-level property (a
 //! bumpless change that changes the response) is tested in the controllers crate
 //! (`cascade::tests::a_retuned_roll_gain_changes_the_response_without_a_step`).
 
@@ -144,13 +144,54 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
     }
     let f = run.finish();
     let s = f.summary();
-    let journals: Vec<PathBuf> = s["journals"]
+    let all: Vec<PathBuf> = s["journals"]
         .as_array()
         .unwrap_or_else(|| panic!("{s}"))
         .iter()
         .map(|j| PathBuf::from(j.as_str().unwrap()))
         .collect();
+    let of = |node: &str| -> Vec<PathBuf> {
+        all.iter()
+            .filter(|p| {
+                p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with(&format!("{node}-")))
+            })
+            .cloned()
+            .collect()
+    };
+    let journals = of("control");
     assert_eq!(journals.len(), 2, "{s}");
+    // The actuators journal the watchdog change with the tick's inputs too: the killed
+    // incarnation's journal holds it, and replays identically as far as it goes.
+    let actuators = of("actuators");
+    assert!(!actuators.is_empty(), "{s}");
+    let a = valhil_core::journal::ActuatorsJournal::open_with(&actuators[0], true).unwrap();
+    let watchdog: Vec<f64> = a
+        .records
+        .iter()
+        .filter_map(|r| {
+            r.input
+                .param
+                .filter(|p| p.key() == "run.watchdog_timeout_s")
+        })
+        .map(|p| p.value)
+        .collect();
+    assert_eq!(watchdog, vec![0.2], "{}", actuators[0].display());
+    let o = valhil(
+        &[
+            "replay",
+            actuators[0].to_str().unwrap(),
+            "--allow-incomplete",
+        ],
+        &dir,
+    );
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(out.contains("identical: every output"), "{out}");
     // The killed incarnation's journal was never closed: incomplete, read as such.
     let first = Journal::open_with(&journals[0], true).unwrap();
     let changes: Vec<(String, f64)> = first
