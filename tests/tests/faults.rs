@@ -253,7 +253,8 @@ fn valhil_test_judges_scenarios_and_writes_junit() {
 /// `valhil inject` on a live run: the run applies a fault (the plant reports its start), refuses
 /// a second fault on the same target naming the one it has, and `--clear` ends it (the plant
 /// reports its end); bad arguments are refused before anything is sent (exit 2, naming the
-/// key), and a prefix no run serves is exit 2 too.
+/// key), and a prefix no run serves is exit 2 too. The plant journals the injection and the
+/// clear, and its replay applies them at the same ticks.
 #[test]
 fn valhil_inject_applies_refuses_and_clears_on_a_live_run() {
     let _one = serial();
@@ -262,7 +263,9 @@ fn valhil_inject_applies_refuses_and_clears_on_a_live_run() {
     let cfg = write_config(
         &dir,
         "f.toml",
-        &hover(&prefix).replace("hold_s = 4.0", "hold_s = 60.0"),
+        &hover(&prefix)
+            .replace("hold_s = 4.0", "hold_s = 60.0")
+            .replace("auto_arm = true", "auto_arm = true\njournal = true"),
     );
     let mut run = Run::builder(&dir)
         .args(["--duration", "60"])
@@ -309,6 +312,21 @@ fn valhil_inject_applies_refuses_and_clears_on_a_live_run() {
         f["end_s"].as_f64().unwrap() > f["start_s"].as_f64().unwrap(),
         "{f}"
     );
+    // The plant journaled the live injection and the clear as its inputs, and its replay
+    // applies them at the recorded ticks: every output (the ESC 2 status frames that stopped
+    // and came back among them) identical.
+    let plant = std::path::PathBuf::from(s["run_dir"].as_str().unwrap()).join("plant-1.journal");
+    let j = valhil_core::journal::PlantJournal::open(&plant).unwrap();
+    let commands: usize = j.records.iter().map(|r| r.input.len()).sum();
+    assert!(commands >= 2, "{commands} live fault commands journaled");
+    let o = valhil(&["replay", plant.to_str().unwrap()], &dir);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(out.contains("identical: every output"), "{out}");
     let (code, _, err) = {
         let out = valhil(&["inject", "--prefix", "nosuchrun", "--clear"], &dir);
         (
