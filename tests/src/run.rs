@@ -165,6 +165,20 @@ pub fn valhil(args: &[&str], dir: &Path) -> Output {
         .unwrap_or_else(|e| panic!("spawn valhil {args:?}: {e}"))
 }
 
+/// The stdout of `valhil args` run in `dir`, asserting that it succeeded (`ok`) or failed;
+/// the assertion prints stdout and stderr.
+pub fn valhil_stdout(args: &[&str], dir: &Path, ok: bool) -> String {
+    let o = valhil(args, dir);
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert_eq!(
+        o.status.success(),
+        ok,
+        "valhil {args:?}:\n{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    out
+}
+
 /// The lines of `r`, read on a thread of their own (ends at EOF or when the receiver goes).
 pub fn lines_of<R: std::io::Read + Send + 'static>(r: R, echo: bool) -> Receiver<String> {
     let (tx, rx) = std::sync::mpsc::channel();

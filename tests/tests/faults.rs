@@ -12,7 +12,7 @@ use std::path::Path;
 
 use valhil_drivers::can::candump::read_log;
 use valhil_drivers::can::faulty::frame_type_and_source;
-use valhil_tests::run::{Run, scratch, serial, unique, valhil, write_config};
+use valhil_tests::run::{Run, scratch, serial, unique, valhil, valhil_stdout, write_config};
 
 /// A short hover of run `prefix` at 2.5 kg.
 fn hover(prefix: &str) -> String {
@@ -319,13 +319,7 @@ fn valhil_inject_applies_refuses_and_clears_on_a_live_run() {
     let j = valhil_core::journal::PlantJournal::open(&plant).unwrap();
     let commands: usize = j.records.iter().map(|r| r.input.len()).sum();
     assert!(commands >= 2, "{commands} live fault commands journaled");
-    let o = valhil(&["replay", plant.to_str().unwrap()], &dir);
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success(),
-        "{out}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    let out = valhil_stdout(&["replay", plant.to_str().unwrap()], &dir, true);
     assert!(out.contains("identical: every output"), "{out}");
     let (code, _, err) = {
         let out = valhil(&["inject", "--prefix", "nosuchrun", "--clear"], &dir);

@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 
 use valhil_core::journal::Journal;
 use valhil_core::journal::replay::journal_config;
-use valhil_tests::run::{Run, scratch, serial, unique, valhil, wait_for, write_config};
+use valhil_tests::run::{
+    Run, scratch, serial, unique, valhil, valhil_stdout, wait_for, write_config,
+};
 
 /// `valhil param ARGS --prefix P`: exit code, stdout and stderr.
 fn param(prefix: &str, args: &[&str], dir: &Path) -> (Option<i32>, String, String) {
@@ -177,19 +179,14 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
         .map(|p| p.value)
         .collect();
     assert_eq!(watchdog, vec![0.2], "{}", actuators[0].display());
-    let o = valhil(
+    let out = valhil_stdout(
         &[
             "replay",
             actuators[0].to_str().unwrap(),
             "--allow-incomplete",
         ],
         &dir,
-    );
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success(),
-        "{out}{}",
-        String::from_utf8_lossy(&o.stderr)
+        true,
     );
     assert!(out.contains("identical: every output"), "{out}");
     // The killed incarnation's journal was never closed: incomplete, read as such.
@@ -211,14 +208,7 @@ fn a_gain_set_on_a_flying_run_acts_survives_a_restart_and_replays() {
     for (j, flag) in journals.iter().zip([Some("--allow-incomplete"), None]) {
         let mut args = vec!["replay", j.to_str().unwrap()];
         args.extend(flag);
-        let o = valhil(&args, &dir);
-        let out = String::from_utf8_lossy(&o.stdout);
-        assert!(
-            o.status.success(),
-            "{}: {out}{}",
-            j.display(),
-            String::from_utf8_lossy(&o.stderr)
-        );
+        let out = valhil_stdout(&args, &dir, true);
         assert!(out.contains("identical"), "{out}");
     }
     std::fs::remove_dir_all(&dir).ok();

@@ -6,7 +6,9 @@
 
 use std::path::{Path, PathBuf};
 
-use valhil_tests::run::{Run, scratch, serial, unique, valhil, write_config};
+use valhil_tests::run::{
+    Run, scratch, serial, unique, valhil, valhil_stdout as replay, write_config,
+};
 
 /// The journaled nodes, in the order the summary lists their journals (sorted by name).
 const JOURNALED: [&str; 4] = ["actuators", "control", "plant", "sensors"];
@@ -87,19 +89,6 @@ fn record(
         })
         .collect();
     (journals, dir)
-}
-
-/// The stdout of `valhil replay args`, asserting its exit status.
-fn replay(args: &[&str], dir: &Path, ok: bool) -> String {
-    let o = valhil(args, dir);
-    let out = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert_eq!(
-        o.status.success(),
-        ok,
-        "valhil {args:?}:\n{out}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    out
 }
 
 /// Each journal replays to zero differences over as many ticks as its node ran; a changed
