@@ -153,14 +153,17 @@ fn replays_identically(journals: &[(PathBuf, u64)], dir: &Path) {
         out.contains("first divergence") && out.contains("field truth."),
         "{out}"
     );
-    // A GNSS timeout shorter than its period: the sensors publish fewer estimates.
+    // A GNSS timeout far shorter than its period (2 ms against 20 ms at 50 Hz): the sensors
+    // publish fewer estimates. Not 20 ms: on the triggered schedule the sensors tick on the
+    // AHRS (200 Hz, the same absolute schedule), so a fix is never older than one period
+    // and a timeout of one period only catches jitter (CI once saw none).
     let sensors = journals[3].0.to_str().unwrap();
     let out = replay(
         &[
             "replay",
             sensors,
             "--set",
-            "run.sensor_reader.gnss_timeout_ms=20",
+            "run.sensor_reader.gnss_timeout_ms=2",
         ],
         dir,
         false,
