@@ -3,6 +3,8 @@
 //! with `run.journal = true` on the triggered one. A changed key shows as a difference in each
 //! node; a control node killed and restarted leaves one journal per incarnation; a run with an
 //! ESC gone silent replays the plant's fault and the actuators' failsafe at the recorded tick.
+//! Each run is also re-flown in closed loop (`--closed-loop`): to the bit unchanged, and with
+//! a change that reaches the nodes it does not touch through the vehicle.
 
 use std::path::{Path, PathBuf};
 
@@ -91,6 +93,91 @@ fn record(
     (journals, dir)
 }
 
+/// The run re-flown in closed loop (`--closed-loop`): unchanged, every node's every tick is
+/// reproduced to the bit; with a heavier vehicle, the controller (which knows the mass)
+/// commands more thrust, the plant moves otherwise and the sensors report it, though nothing
+/// of the sensors changed: the open-loop replay of their journal with the same change stays
+/// identical. A run folder without the plant's journal cannot be re-flown.
+fn refly_reproduces(journals: &[(PathBuf, u64)], run_dir: &str, dir: &Path) {
+    let out = replay(&["replay", run_dir, "--closed-loop"], dir, true);
+    for (path, ticks) in journals {
+        let name = path.file_name().unwrap().to_str().unwrap();
+        let node = name.split('-').next().unwrap();
+        assert!(
+            out.contains(&format!(
+                "  {node}: ticks {ticks}, outputs identical to the recording: {ticks}\n"
+            )),
+            "{out}"
+        );
+    }
+    assert!(
+        out.contains("position differs by at most 0e0 m") || out.contains("at most 0.000e0 m"),
+        "{out}"
+    );
+    assert!(
+        out.contains("reproduced: every output of every node, the truth included"),
+        "{out}"
+    );
+    let out = replay(
+        &[
+            "replay",
+            run_dir,
+            "--closed-loop",
+            "--set",
+            "plant.mass_kg=2.3",
+        ],
+        dir,
+        true,
+    );
+    let line = |node: &str| {
+        out.lines()
+            .find(|l| l.trim_start().starts_with(&format!("{node}: ticks")))
+            .unwrap_or_else(|| panic!("no {node} line in:\n{out}"))
+            .to_string()
+    };
+    for node in ["plant", "sensors", "control", "actuators"] {
+        assert!(line(node).contains("first difference at record"), "{out}");
+    }
+    assert!(!out.contains("at most 0.000e0 m"), "{out}");
+    assert!(out.contains("with plant.mass_kg=2.3"), "{out}");
+    let sensors = journals[3].0.to_str().unwrap();
+    let open = replay(
+        &["replay", sensors, "--set", "plant.mass_kg=2.3"],
+        dir,
+        true,
+    );
+    assert!(
+        open.contains("identical: every output replayed bit for bit"),
+        "{open}"
+    );
+    // Without the plant's journal: refused, naming it.
+    let partial = dir.join(format!(
+        "no-plant-{}",
+        Path::new(run_dir).file_name().unwrap().to_str().unwrap()
+    ));
+    std::fs::create_dir_all(&partial).unwrap();
+    for (path, _) in journals
+        .iter()
+        .filter(|(p, _)| !p.ends_with("plant-1.journal"))
+    {
+        std::fs::copy(path, partial.join(path.file_name().unwrap())).unwrap();
+    }
+    let o = valhil(&["replay", partial.to_str().unwrap(), "--closed-loop"], dir);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("no journal of the plant node"), "{err}");
+    // The closed loop re-flies every node: `--node` does not go with it.
+    let o = valhil(
+        &["replay", run_dir, "--closed-loop", "--node", "control"],
+        dir,
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("cannot be used with"),
+        "{err}"
+    );
+}
+
 /// Each journal replays to zero differences over as many ticks as its node ran; a changed
 /// key that acts on a node's step shows as a difference, open loop.
 fn replays_identically(journals: &[(PathBuf, u64)], dir: &Path) {
@@ -105,6 +192,7 @@ fn replays_identically(journals: &[(PathBuf, u64)], dir: &Path) {
     let run_dir = journals[0].0.parent().unwrap().to_str().unwrap();
     let out = replay(&["replay", run_dir], dir, true);
     assert_eq!(out.matches("identical: every output").count(), 4, "{out}");
+    refly_reproduces(journals, run_dir, dir);
     // One node's journals only.
     let out = replay(&["replay", run_dir, "--node", "actuators"], dir, true);
     assert!(
@@ -235,6 +323,14 @@ fn a_killed_and_restarted_control_node_replays_each_incarnation() {
         "{}",
         out.stderr
     );
+    // A run with a restarted node is not re-flown: which incarnation would fly?
+    let o = valhil(
+        &["replay", run_dir.to_str().unwrap(), "--closed-loop"],
+        &dir,
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("the control node has 2 journals"), "{err}");
     let first = journals[1].to_str().unwrap();
     let o = valhil(&["replay", first], &dir);
     assert!(!o.status.success(), "a killed node's journal is incomplete");
@@ -311,6 +407,26 @@ fn an_esc_gone_silent_replays_its_failsafe_at_the_recorded_tick() {
         .unwrap_or_else(|| panic!("no failsafe in the replay:\n{out}"));
     let (rec, rep) = line.split_once(", replayed ").unwrap();
     assert_eq!(rec.split("recorded ").nth(1), Some(rep), "{line}");
+    // Re-flown in closed loop, the fault and the failsafe come again, bit for bit.
+    let out = replay(
+        &["replay", run_dir.to_str().unwrap(), "--closed-loop"],
+        &dir,
+        true,
+    );
+    assert!(
+        out.contains("reproduced: every output of every node"),
+        "{out}"
+    );
+    let failsafes: Vec<u64> = out
+        .lines()
+        .find(|l| l.trim_start().starts_with("failsafes"))
+        .unwrap_or_else(|| panic!("{out}"))
+        .split_whitespace()
+        .skip(1)
+        .map(|n| n.parse().unwrap())
+        .collect();
+    assert!(failsafes.len() == 2 && failsafes[0] >= 1, "{out}");
+    assert_eq!(failsafes[0], failsafes[1], "{out}");
 }
 
 /// `valhil bench journal`, one short pair: both variants flown, the journaled run's four

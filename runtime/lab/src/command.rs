@@ -272,6 +272,12 @@ pub struct ReplayArgs {
     /// timeline; written by `valhil-logger replay`).
     #[arg(long)]
     pub rrd: Option<PathBuf>,
+    /// Re-fly the whole run instead (every node's journal, each node fed by the others as
+    /// re-flown, on the recorded ticks, sample ages and frame ages): with `--set`, what the
+    /// change does to the flight; without, whether the run is reproduced. See
+    /// `valhil_core::journal::closed`.
+    #[arg(long, conflicts_with_all = ["nodes", "rrd"])]
+    pub closed_loop: bool,
 }
 
 impl ReplayArgs {

@@ -74,6 +74,7 @@
 //! # Ok::<(), anyhow::Error>(())
 //! ```
 
+pub mod closed;
 pub mod codec;
 pub mod crc;
 pub mod records;

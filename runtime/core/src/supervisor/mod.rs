@@ -33,8 +33,8 @@ mod supervise;
 pub use operator::{OPERATOR_CONFIRM_TIMEOUT, operator};
 pub use process::terminate;
 pub use summary::{
-    ContractError, FlightTally, JournalFigures, LatencyFigures, LoggerReport, LoopSummary,
-    RealtimeSummary, RrdStatus, RunSummary, StreamCount,
+    ContractError, FlightFigures, FlightTally, JournalFigures, LatencyFigures, LoggerReport,
+    LoopSummary, RealtimeSummary, RrdStatus, RunSummary, StreamCount,
 };
 pub use supervise::{check_multiprocess_bus, resolve_config, run, utc_stamp};
 

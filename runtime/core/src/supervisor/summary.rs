@@ -716,6 +716,26 @@ impl FlightTally {
         l.get(l.len() / 2).map_or(0.0, |&n| n as f64 / 1000.0)
     }
 
+    /// The flight's figures so far, its tracking judged by `criteria` (what [`Self::fill`]
+    /// puts in a summary; the closed-loop re-fly compares two).
+    pub fn figures(&self, criteria: &Criteria) -> FlightFigures {
+        let (rms, max, alt_dev) = (
+            self.metrics.rms_xy_m(),
+            self.metrics.max_xy_m(),
+            self.metrics.max_alt_dev_m(),
+        );
+        FlightFigures {
+            reached_altitude: self.reached,
+            crashed: self.crashed,
+            max_altitude_m: self.max_altitude_m,
+            rms_xy_m: rms,
+            max_xy_m: max,
+            max_alt_dev_m: alt_dev,
+            failsafes: self.failsafes,
+            tracks: judge(criteria, self.reached, self.crashed, rms, max, alt_dev),
+        }
+    }
+
     /// Fills the flight's fields of `summary` (the tracking, judged by `criteria`, the
     /// altitudes, crash, failsafes, foreign commands, latency); the others stay as they are.
     pub fn fill(&self, summary: &mut RunSummary, criteria: &Criteria) {
@@ -740,6 +760,27 @@ impl FlightTally {
         summary.sensor_to_esc = self.sensor_to_esc();
         summary.criteria = *criteria;
     }
+}
+
+/// A flight's outcome and tracking, as [`FlightTally::figures`] reports it.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct FlightFigures {
+    /// The setpoint said the altitude was reached.
+    pub reached_altitude: bool,
+    /// The plant crashed.
+    pub crashed: bool,
+    /// Highest altitude (m).
+    pub max_altitude_m: f64,
+    /// RMS horizontal error over the path and the hold (m; infinite without those phases).
+    pub rms_xy_m: f64,
+    /// Largest horizontal error over the path and the hold (m).
+    pub max_xy_m: f64,
+    /// Largest altitude deviation over the path and the hold (m).
+    pub max_alt_dev_m: f64,
+    /// Failsafes the actuators entered.
+    pub failsafes: u32,
+    /// The tracking criteria were met.
+    pub tracks: bool,
 }
 
 /// Samples received and lost on one stream of the logger.
