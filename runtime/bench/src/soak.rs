@@ -125,6 +125,21 @@ fn run_children(parent: u32) -> BTreeMap<String, u32> {
     out
 }
 
+/// The soak's config (TOML): `deploy/sim.toml` on its own prefix and bus, the mission, then a
+/// hold of `duration_s` (the take-off and the path come first, so it outlasts the run),
+/// within `mission.hold_s`'s range: past it (over an hour) the mission ends before the run.
+fn soak_config(tag: &str, duration_s: f64) -> Result<String> {
+    let mut cfg = valhil_core::config::Config::from_toml_str(
+        valhil_core::supervisor::SIM_TOML,
+        "deploy/sim.toml",
+    )?;
+    cfg.run.prefix = tag.to_string();
+    cfg.run.bus = format!("shm:{tag}");
+    let max = valhil_core::config::bounds::range_of("mission.hold_s").map_or(duration_s, |r| r.hi);
+    cfg.mission.hold_s = duration_s.min(max);
+    Ok(toml::to_string(&cfg)?)
+}
+
 /// Flies the soak with `exe` (the `valhil` binary) in `dir`: a run of `duration_s`.
 pub fn bench_soak(exe: &Path, dir: &Path, duration_s: f64) -> Result<SoakBench> {
     use valhil_core::ipc::samples::{LoopHealth, NodeId};
@@ -135,16 +150,8 @@ pub fn bench_soak(exe: &Path, dir: &Path, duration_s: f64) -> Result<SoakBench> 
     );
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tag = format!("benchsoak{}", std::process::id());
-    let mut cfg = valhil_core::config::Config::from_toml_str(
-        valhil_core::supervisor::SIM_TOML,
-        "deploy/sim.toml",
-    )?;
-    cfg.run.prefix = tag.clone();
-    cfg.run.bus = format!("shm:{tag}");
-    // The mission, then a hold that outlasts the soak.
-    cfg.mission.hold_s = duration_s + 60.0;
     let config = dir.join("soak.toml");
-    std::fs::write(&config, toml::to_string(&cfg)?)
+    std::fs::write(&config, soak_config(&tag, duration_s)?)
         .with_context(|| format!("writing {}", config.display()))?;
     let rrd: PathBuf = dir.join("soak.rrd");
     let services = ServiceSet::builder()
@@ -334,6 +341,18 @@ impl SoakBench {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The default hour's config loads (its hold was 3660 s once, outside `mission.hold_s`'s
+    /// range, and `valhil run` refused it), and the hold covers the run up to the range.
+    #[test]
+    fn the_soak_config_loads_for_an_hour_and_longer() {
+        for (d, hold) in [(5.0, 5.0), (3600.0, 3600.0), (7200.0, 3600.0)] {
+            let text = soak_config("soaktest", d).unwrap();
+            let cfg = valhil_core::config::Config::from_toml_str(&text, "soak.toml").unwrap();
+            assert_eq!(cfg.mission.hold_s, hold);
+            assert_eq!(cfg.run.bus, "shm:soaktest");
+        }
+    }
 
     #[test]
     fn rss_of_this_process_is_read_and_children_found() {
