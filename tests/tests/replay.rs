@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use valhil_tests::run::{
-    Run, scratch, serial, unique, valhil, valhil_stdout as replay, write_config,
+    Run, scratch, serial, unique, valhil, valhil_stdout as replay, wait_for, write_config,
 };
 
 /// The journaled nodes, in the order the summary lists their journals (sorted by name).
@@ -474,4 +474,111 @@ fn bench_journal_flies_both_variants_and_replays_the_journals() {
     }
     assert_eq!(runs[1]["replays_identical"], true, "{v}");
     assert_eq!(v["ratios"][2].as_array().unwrap().len(), 1, "{v}");
+}
+
+/// A node started alone (as systemd starts it: no `valhil run`, so no run folder and no
+/// incarnation handed out) journals into `runs/<stamp>-<node>-0.journal` under its working
+/// folder, and that journal replays identically; a malformed incarnation in a node's
+/// environment (`VALHIL_NODE_INCARNATION`, read by every node but control, which has its own
+/// identity from the supervisor) is refused, naming the variable and the value.
+#[test]
+fn a_node_started_alone_journals_into_runs() {
+    use std::process::{Command, Stdio};
+    let _one = serial();
+    let dir = scratch("replay-alone");
+    let prefix = unique("ral");
+    let cfg = write_config(
+        &dir,
+        "run.toml",
+        &format!("[run]\nprefix = \"{prefix}\"\njournal = true\n"),
+    );
+    // Killed when the test ends, however it ends.
+    struct Child(std::process::Child);
+    impl Drop for Child {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let node = |name: &str, incarnation: Option<&str>| {
+        let mut c = Command::new(valhil_tests::valhil_bin());
+        c.args(["node", name, "--config"])
+            .arg(&cfg)
+            .args(["--prefix", &prefix])
+            .current_dir(&dir)
+            .env_remove("VALHIL_RUN_DIR")
+            .env_remove("VALHIL_NODE_INCARNATION")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
+        if let Some(v) = incarnation {
+            c.env("VALHIL_NODE_INCARNATION", v);
+        }
+        c
+    };
+    let mut bad = Child(
+        node("sensors", Some("second"))
+            .spawn()
+            .expect("spawn valhil node"),
+    );
+    let stderr = valhil_tests::run::lines_of(bad.0.stderr.take().unwrap(), false);
+    let mut status = None;
+    wait_for("the sensors node to refuse its incarnation", || {
+        status = bad.0.try_wait().unwrap();
+        status.is_some()
+    });
+    let err: Vec<String> = stderr.iter().collect();
+    assert!(status.is_some_and(|s| !s.success()), "{err:?}");
+    assert!(
+        err.iter()
+            .any(|l| l.contains("VALHIL_NODE_INCARNATION=second: not an incarnation number")),
+        "{err:?}"
+    );
+    let mut child = Child(node("control", None).spawn().expect("spawn valhil node"));
+    let stderr = valhil_tests::run::lines_of(child.0.stderr.take().unwrap(), false);
+    let journal = || {
+        std::fs::read_dir(dir.join("runs"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.path())
+            .find(|p| p.to_string_lossy().ends_with("-control-0.journal"))
+    };
+    wait_for("the journal file", || journal().is_some());
+    let path = journal().unwrap();
+    let size = || std::fs::metadata(&path).map_or(0, |m| m.len());
+    let header = size();
+    wait_for("the first records on disk", || size() > header);
+    valhil_tests::run::signal(child.0.id() as i32, libc::SIGTERM);
+    let mut status = None;
+    wait_for("the control node to stop on SIGTERM", || {
+        status = child.0.try_wait().unwrap();
+        status.is_some()
+    });
+    let status = status.unwrap();
+    let log: Vec<String> = stderr.iter().collect();
+    assert!(status.success(), "{status}: {log:?}");
+    let reported = log
+        .iter()
+        .find(|l| {
+            let name = path.file_name().unwrap().to_string_lossy();
+            l.contains(&format!("journal runs/{name}: "))
+        })
+        .unwrap_or_else(|| panic!("no journal report in {log:?}"));
+    let out = replay(&["replay", path.to_str().unwrap()], &dir, true);
+    assert!(
+        out.contains("(control node, incarnation 0,")
+            && out.contains("identical: every output replayed bit for bit"),
+        "{out}"
+    );
+    let ticks: u64 = reported
+        .rsplit(": ")
+        .next()
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{reported}"));
+    assert!(ticks > 0, "{reported}");
+    assert!(
+        out.contains(&format!("ticks replayed: {ticks}, identical: {ticks}")),
+        "{out}"
+    );
 }
