@@ -43,7 +43,7 @@
 
 use std::cell::RefCell;
 use std::collections::{HashMap, VecDeque};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::rc::Rc;
 use std::time::Duration;
 
@@ -56,12 +56,12 @@ use valhil_drivers::tic::protocol::{Command, Protocol};
 use valhil_plant::params::Airframe;
 
 use super::codec::Fields;
-use super::replay::{ReplayBus, ReplayIo, ReplayOptions, journal_config, journal_files, with_set};
+use super::replay::{ReplayBus, ReplayIo, ReplayOptions, config_with, journal_files, open_checked};
 use super::{
-    ActuatorsJournal, ActuatorsRecord, DeviceTape, Journal, JournalHeader, NodeJournal,
-    PlantJournal, SensorsJournal,
+    ActuatorsJournal, ActuatorsRecord, DeviceTape, Journal, JournalHeader, PlantJournal,
+    SensorsJournal,
 };
-use crate::config::{Config, TicConfig};
+use crate::config::TicConfig;
 use crate::ipc::samples::{ActuatorFeedback, EventCode, EventLevel, PlantTruth, Sample};
 use crate::nodes::actuators::tic::{TicLink, TicSnapshot};
 use crate::nodes::actuators::{ActuatorsDevices, ActuatorsInput, ActuatorsNode};
@@ -423,18 +423,6 @@ struct RunJournals {
     actuators: ActuatorsJournal,
 }
 
-fn open_one<R: super::Record>(path: &Path, o: &ReplayOptions) -> Result<NodeJournal<R>> {
-    let j = NodeJournal::<R>::open_with(path, o.allow_incomplete)?;
-    anyhow::ensure!(
-        o.any_version || j.header.valhil_version == super::VALHIL_VERSION,
-        "{}: written by valhil {}, this is valhil {}: --any-version re-flies it anyway",
-        path.display(),
-        j.header.valhil_version,
-        super::VALHIL_VERSION
-    );
-    Ok(j)
-}
-
 impl RunJournals {
     /// The journals among `paths` (run folders or journal files): one per node, each the
     /// node's only incarnation.
@@ -482,10 +470,10 @@ impl RunJournals {
             );
         }
         let j = Self {
-            plant: open_one(&by_node[PLANT][0], o)?,
-            sensors: open_one(&by_node[SENSORS][0], o)?,
-            control: open_one(&by_node[CONTROL][0], o)?,
-            actuators: open_one(&by_node[ACTUATORS][0], o)?,
+            plant: open_checked(&by_node[PLANT][0], o)?,
+            sensors: open_checked(&by_node[SENSORS][0], o)?,
+            control: open_checked(&by_node[CONTROL][0], o)?,
+            actuators: open_checked(&by_node[ACTUATORS][0], o)?,
         };
         // One run: every node ticked while the plant did.
         let span = |first: Option<u64>, last: Option<u64>| first.zip(last);
@@ -529,17 +517,6 @@ impl RunJournals {
     }
 }
 
-fn changed<R>(j: &NodeJournal<R>, set: &[String]) -> Result<Config> {
-    let mut cfg = journal_config(j)?;
-    for kv in set {
-        let (k, v) = kv
-            .split_once('=')
-            .with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
-        cfg = with_set(&cfg, k.trim(), v.trim())?;
-    }
-    Ok(cfg)
-}
-
 /// The re-fly in progress.
 struct Refly<'a> {
     j: &'a RunJournals,
@@ -581,8 +558,11 @@ struct Refly<'a> {
     tally_reflown: FlightTally,
 }
 
-fn put<T: Fields>(v: &T, out: &mut Vec<u8>) {
-    v.put(out);
+/// `v`'s journal encoding: equal encodings, equal values to the bit.
+fn encoded<T: Fields>(v: &T) -> Vec<u8> {
+    let mut out = Vec::with_capacity(T::SIZE);
+    v.put(&mut out);
+    out
 }
 
 /// The first scalar of `name` that differs between `a` and `b`, with both values.
@@ -799,14 +779,9 @@ impl Refly<'_> {
                     let tx = std::mem::take(&mut self.io[part].borrow_mut().tx);
                     self.sent[part].push(tx);
                 }
-                let same = {
-                    let (mut a, mut b) = (Vec::new(), Vec::new());
-                    put(&rec.output, &mut a);
-                    put(&out, &mut b);
-                    a == b
-                        && self.sent[PART_ESC][k] == rec.esc.tx
-                        && self.sent[PART_SENSOR][k] == rec.sensor.tx
-                };
+                let same = encoded(&rec.output) == encoded(&out)
+                    && self.sent[PART_ESC][k] == rec.esc.tx
+                    && self.sent[PART_SENSOR][k] == rec.sensor.tx;
                 let field = || {
                     first_field("truth", &rec.output, &out)
                         .or_else(|| frames_field("esc.tx", &rec.esc.tx, &self.sent[PART_ESC][k]))
@@ -835,15 +810,8 @@ impl Refly<'_> {
                     .tick(&rec.tick, (), &mut self.events)
                     .with_context(|| format!("re-flying sensors record {k}"))?;
                 let tx = std::mem::take(&mut self.io[PART_SENSORS].borrow_mut().tx);
-                let same = out.map(|s| {
-                    let mut v = Vec::new();
-                    put(&s, &mut v);
-                    v
-                }) == rec.output.map(|s| {
-                    let mut v = Vec::new();
-                    put(&s, &mut v);
-                    v
-                }) && tx == rec.tape.tx;
+                let same = out.as_ref().map(encoded) == rec.output.as_ref().map(encoded)
+                    && tx == rec.tape.tx;
                 let field = match (&rec.output, &out) {
                     (Some(a), Some(b)) => first_field("state", a, b),
                     (a, b) if a.is_some() != b.is_some() => Some(format!(
@@ -883,12 +851,7 @@ impl Refly<'_> {
                     .tick(&rec.tick, input, &mut self.events)
                     .with_context(|| format!("re-flying control record {k}"))?;
                 let enc = |o: &Option<ControlOutput>| {
-                    o.map(|o| {
-                        let mut v = Vec::new();
-                        put(&o.command, &mut v);
-                        put(&o.setpoint, &mut v);
-                        v
-                    })
+                    o.map(|o| (encoded(&o.command), encoded(&o.setpoint)))
                 };
                 let same = enc(&out) == enc(&rec.output);
                 if let Some(o) = &rec.output {
@@ -946,12 +909,7 @@ impl Refly<'_> {
                     .tick(&rec.tick, input, &mut self.events)
                     .with_context(|| format!("re-flying actuators record {k}"))?;
                 let tx = std::mem::take(&mut self.io[PART_ACTUATORS].borrow_mut().tx);
-                let same = {
-                    let (mut a, mut b) = (Vec::new(), Vec::new());
-                    put(&rec.output, &mut a);
-                    put(&out, &mut b);
-                    a == b && tx == rec.tape.tx
-                };
+                let same = encoded(&rec.output) == encoded(&out) && tx == rec.tape.tx;
                 let set = self.tic_io.borrow_mut().set_m.take();
                 let same = same
                     && set.map(|t| t.map(f64::to_bits))
@@ -1006,10 +964,10 @@ impl Refly<'_> {
 pub fn refly(paths: &[PathBuf], o: &ReplayOptions) -> Result<ClosedLoopReport> {
     let j = RunJournals::open(paths, o)?;
     let cfgs = [
-        changed(&j.plant, &o.set)?,
-        changed(&j.sensors, &o.set)?,
-        changed(&j.control, &o.set)?,
-        changed(&j.actuators, &o.set)?,
+        config_with(&j.plant, o)?,
+        config_with(&j.sensors, o)?,
+        config_with(&j.control, o)?,
+        config_with(&j.actuators, o)?,
     ];
     let act_cfg = &cfgs[ACTUATORS];
     let airframe = act_cfg.run.airframe;
@@ -1292,7 +1250,7 @@ mod tests {
     /// driver refuses.
     #[test]
     fn target_steps_are_the_drivers() {
-        let cfg = Config::default();
+        let cfg = crate::config::Config::default();
         for c in cfg.run.tic_driver_configs(&cfg.plant) {
             let d = TicDriver::new(MemoryPort::new(), c.clone()).unwrap();
             for arm_m in [0.2, 0.2123456, 0.25, 0.2999999, 0.3, 0.19, 0.31, f64::NAN] {

@@ -886,7 +886,7 @@ pub fn journal_files(paths: &[std::path::PathBuf]) -> Result<Vec<std::path::Path
     Ok(out)
 }
 
-fn open_checked<R: super::Record>(
+pub(super) fn open_checked<R: super::Record>(
     path: &std::path::Path,
     o: &ReplayOptions,
 ) -> Result<NodeJournal<R>> {
@@ -901,7 +901,7 @@ fn open_checked<R: super::Record>(
     Ok(j)
 }
 
-fn config_with<R>(j: &NodeJournal<R>, o: &ReplayOptions) -> Result<Config> {
+pub(super) fn config_with<R>(j: &NodeJournal<R>, o: &ReplayOptions) -> Result<Config> {
     let mut cfg = journal_config(j)?;
     for kv in &o.set {
         let (k, v) = kv
