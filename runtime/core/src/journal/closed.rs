@@ -7,7 +7,9 @@
 //!
 //! What is kept from the recording, so that the re-fly sees the same timing:
 //!
-//! - **the ticks**: each node ticks on its recorded [`Tick`](crate::rtloop::Tick)s (index, wake and deadline times);
+//! - **the ticks**: each node ticks on its recorded [`Tick`](crate::rtloop::Tick)s (index,
+//!   wake and deadline times), in the order of their wake times, a tick running after every
+//!   tick it was given something by;
 //! - **the sample ages**: a node's tick gets the stream sample of the same producer sequence
 //!   it got when recorded (the newest command, the state of that age), with the recorded
 //!   sequence and stamp, and the re-flown values;
@@ -16,10 +18,10 @@
 //!   traced back to the tick and place of its sender that sent it (by its identifier and
 //!   bytes, in each sender's order), so a frame dropped on the wire stays dropped, and a frame
 //!   no node's tick sent (a corrupted one, a babbling node's, one sent as a node started) is
-//!   given as recorded;
+//!   given as recorded, as are the frames the plant's two participants pass each other within
+//!   one tick (neither acts on the other's);
 //! - **the rest of the world**: the operator's commands, the live faults and parameter changes
-//!   as recorded; the seed and the `[[faults]]` schedule from the journaled config.
-//!
+//!   as recorded; the seed and the `[[faults]]` schedule from the journaled config;
 //! - **the Tic line's timing**: the actuators' Tic thread is not a node and has no journal of
 //!   its own, but the plant's journal holds every byte its boards read, tick by tick. The
 //!   re-flown boards read those very bytes at those very ticks, with each "set target
@@ -37,9 +39,12 @@
 //! A node whose producer, re-flown, published nothing where the recording had a sample gets
 //! none, and a frame its sender did not send again is not received: both are counted.
 //!
-//! Runs with a restarted node (more than one incarnation) and runs on hardware (no plant
-//! journal, or Tic ports that are not the emulated boards) cannot be re-flown: an error says
-//! which.
+//! Runs with a restarted node (more than one incarnation), runs on hardware (no plant
+//! journal, or Tic ports that are not the emulated boards) and journals of different runs
+//! cannot be re-flown: an error says which.
+//!
+//! Written by hand: no crate composes valhil's own nodes; the composition follows the
+//! in-process lockstep of `runtime/core/tests/lockstep.rs`.
 
 use std::cell::RefCell;
 use std::collections::{HashMap, VecDeque};
