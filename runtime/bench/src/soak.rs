@@ -148,6 +148,16 @@ pub fn bench_soak(exe: &Path, dir: &Path, duration_s: f64) -> Result<SoakBench> 
         duration_s.is_finite() && duration_s >= 5.0,
         "--duration-s {duration_s}: at least 5 s"
     );
+    // The logger's growth and the recording's size are half of what a soak measures: a
+    // `valhil run` that cannot find it flies unrecorded, with a warning an hour-long soak
+    // would only show at its end.
+    let logger = exe.with_file_name("valhil-logger");
+    anyhow::ensure!(
+        logger.exists(),
+        "{} not found next to {}: the soak would fly unrecorded (build it with `cargo build --release -p valhil-logger`)",
+        logger.display(),
+        exe.display()
+    );
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tag = format!("benchsoak{}", std::process::id());
     let config = dir.join("soak.toml");
@@ -352,6 +362,19 @@ mod tests {
             assert_eq!(cfg.mission.hold_s, hold);
             assert_eq!(cfg.run.bus, "shm:soaktest");
         }
+    }
+
+    /// Without `valhil-logger` next to the `valhil` it runs, the soak refuses to start (once,
+    /// an hour flew unrecorded because of it).
+    #[test]
+    fn the_soak_refuses_to_fly_without_the_logger() {
+        let dir = std::env::temp_dir().join(format!("valhil-soak-nolog-{}", std::process::id()));
+        let err = bench_soak(&dir.join("valhil"), &dir, 5.0).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("valhil-logger not found next to"),
+            "{err:#}"
+        );
+        assert!(!dir.exists(), "nothing written: {}", dir.display());
     }
 
     #[test]
