@@ -10,9 +10,9 @@
 //! - **the ticks**: each node ticks on its recorded [`Tick`](crate::rtloop::Tick)s (index,
 //!   wake and deadline times), in the order of their wake times, a tick running after every
 //!   tick it was given something by;
-//! - **the sample ages**: a node's tick gets the stream sample of the same producer sequence
-//!   it got when recorded (the newest command, the state of that age), with the recorded
-//!   sequence and stamp, and the re-flown values;
+//! - **the sample ages**: a node's tick gets the re-flown version of the stream sample it got
+//!   when recorded (what the producer published in the tick that published it: the newest
+//!   command, the state of that age), with the recorded sequence and stamp;
 //! - **the frame ages**: a node's tick gets, in the recorded order and with the recorded
 //!   receive stamps, the re-flown versions of the frames it received; each received frame is
 //!   traced back to the tick and place of its sender that sent it (by its identifier and
@@ -542,9 +542,11 @@ struct Refly<'a> {
     deliveries: [Deliveries; 4],
     /// Per participant, per record run: the frames it sent, re-flown.
     sent: [Vec<Vec<CanFrame>>; 4],
-    /// The records of each producer's `n`th sample: sensors' states, control's commands.
-    state_records: Vec<usize>,
-    command_records: Vec<usize>,
+    /// The wake time and record of each tick that published, per producer: the sensors'
+    /// states, control's commands, the actuators' feedback.
+    state_records: Vec<(u64, usize)>,
+    command_records: Vec<(u64, usize)>,
+    feedback_records: Vec<(u64, usize)>,
     /// The re-flown outputs so far.
     states: Vec<Option<crate::ipc::samples::StateEstimate>>,
     commands: Vec<Option<ControlOutput>>,
@@ -684,23 +686,26 @@ impl Refly<'_> {
         Ok(out)
     }
 
-    /// The re-flown sample of the same producer sequence as `recorded`, with its sequence and
-    /// stamp.
+    /// The re-flown version of the sample `recorded`, with its sequence and stamp: what the
+    /// producer published in the tick that published `recorded` (the last of its ticks that
+    /// woke before the sample's stamp; publishing is the tick's last act, so this holds even
+    /// where a publish failed and the sequence numbers skip a tick).
     fn sample<T: Sample>(
         &mut self,
         recorded: Option<T>,
         producer: usize,
-        record_of: impl Fn(&Self, usize) -> Option<usize>,
+        records: impl Fn(&Self) -> &[(u64, usize)],
         value: impl Fn(&Self, usize) -> Option<T>,
     ) -> Result<Option<T>> {
         let Some(rec) = recorded else {
             return Ok(None);
         };
-        let Ok(n) = usize::try_from(rec.sequence()) else {
-            self.inputs.samples_missing += 1;
-            return Ok(None);
-        };
-        let Some(record) = record_of(self, n) else {
+        let list = records(self);
+        let published = list
+            .partition_point(|(wake_ns, _)| *wake_ns <= rec.timestamp_ns())
+            .checked_sub(1)
+            .map(|i| list[i].1);
+        let Some(record) = published else {
             self.inputs.samples_missing += 1;
             return Ok(None);
         };
@@ -837,13 +842,13 @@ impl Refly<'_> {
                 let state = self.sample(
                     rec.input.state,
                     SENSORS,
-                    |s, n| s.state_records.get(n).copied(),
+                    |s| &s.state_records,
                     |s, r| s.states.get(r).copied().flatten(),
                 )?;
                 let feedback = self.sample(
                     rec.input.feedback,
                     ACTUATORS,
-                    |s, n| (n < s.j.actuators.records.len()).then_some(n),
+                    |s| &s.feedback_records,
                     |s, r| s.feedback.get(r).copied(),
                 )?;
                 let input = ControlInput {
@@ -885,13 +890,13 @@ impl Refly<'_> {
                 let command = self.sample(
                     rec.input.command,
                     CONTROL,
-                    |s, n| s.command_records.get(n).copied(),
+                    |s| &s.command_records,
                     |s, r| s.commands.get(r).copied().flatten().map(|o| o.command),
                 )?;
                 let state = self.sample(
                     rec.input.state,
                     SENSORS,
-                    |s, n| s.state_records.get(n).copied(),
+                    |s| &s.state_records,
                     |s, r| s.states.get(r).copied().flatten(),
                 )?;
                 let (w, t) = std::mem::take(&mut self.deliveries[PART_ACTUATORS][k]);
@@ -1110,14 +1115,21 @@ pub fn refly(paths: &[PathBuf], o: &ReplayOptions) -> Result<ClosedLoopReport> {
             .records
             .iter()
             .enumerate()
-            .filter_map(|(i, r)| r.output.map(|_| i))
+            .filter_map(|(i, r)| r.output.map(|_| (r.tick.wake_ns, i)))
             .collect(),
         command_records: j
             .control
             .records
             .iter()
             .enumerate()
-            .filter_map(|(i, r)| r.output.map(|_| i))
+            .filter_map(|(i, r)| r.output.map(|_| (r.tick.wake_ns, i)))
+            .collect(),
+        feedback_records: j
+            .actuators
+            .records
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (r.tick.wake_ns, i))
             .collect(),
         states: Vec::with_capacity(j.sensors.records.len()),
         commands: Vec::with_capacity(j.control.records.len()),
