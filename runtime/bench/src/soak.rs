@@ -2,7 +2,8 @@
 //! for as long as the soak lasts), watched from outside: per node (and the logger) the
 //! resident set size (`VmRSS` of `/proc/<pid>/status`) when the loops are flying and at the
 //! end, its growth per hour (target < 1 MB/h), the run summary's deadline misses and lost
-//! samples, and the size of the logger's `.rrd` once a minute.
+//! samples, and the size of the logger's recording (every file of it: it is in segments of
+//! `run.logger_segment_s`) once a minute.
 //!
 //! A benchmark, not a test: it prints figures and asserts nothing about them. The first RSS
 //! is read once every node's process is found and the control loop reports health (start-up
@@ -30,6 +31,11 @@ pub struct SoakProcess {
     pub rss_start_kb: u64,
     /// RSS at the last poll before the end (kB).
     pub rss_end_kb: u64,
+    /// The largest RSS of every poll (once a second) between the two (kB): the logger's
+    /// grows within each file of its recording and falls back when the file is finished
+    /// (`run.logger_segment_s`), so its end reading alone depends on where in a file the run
+    /// ended.
+    pub rss_max_kb: u64,
     /// Time between the two readings (s).
     pub rss_span_s: f64,
     /// (end - start) per hour of that span (MB/h; target < 1).
@@ -43,8 +49,10 @@ pub struct SoakProcess {
 pub struct RrdSize {
     /// Seconds since the loops started flying.
     pub t_s: f64,
-    /// File size (bytes).
+    /// Size of every file of the recording (bytes).
     pub bytes: u64,
+    /// How many files (segments) it is in.
+    pub files: usize,
 }
 
 /// The soak's report.
@@ -219,50 +227,52 @@ pub fn bench_soak(exe: &Path, dir: &Path, duration_s: f64) -> Result<SoakBench> 
             .map(|p| ("logger".into(), p)),
     );
     let t0 = Instant::now();
-    // name -> (pid, start kB, last kB, time of the last reading)
-    let mut rss: BTreeMap<String, (u32, u64, u64, f64)> = procs
+    // name -> (pid, start kB, last kB, time of the last reading, largest kB)
+    let mut rss: BTreeMap<String, (u32, u64, u64, f64, u64)> = procs
         .iter()
-        .filter_map(|(n, &pid)| vm_rss_kb(pid).map(|kb| (n.clone(), (pid, kb, kb, 0.0))))
+        .filter_map(|(n, &pid)| vm_rss_kb(pid).map(|kb| (n.clone(), (pid, kb, kb, 0.0, kb))))
         .collect();
     let mut sizes = Vec::new();
-    let size = || std::fs::metadata(&rrd).map_or(0, |m| m.len());
-    sizes.push(RrdSize {
-        t_s: 0.0,
-        bytes: size(),
-    });
+    let size = |t_s: f64| {
+        let files = valhil_core::supervisor::summary::rrd_segment_paths(&rrd);
+        RrdSize {
+            t_s,
+            bytes: files
+                .iter()
+                .map(|f| std::fs::metadata(f).map_or(0, |m| m.len()))
+                .sum(),
+            files: files.len(),
+        }
+    };
+    sizes.push(size(0.0));
     let mut next_minute = 60.0;
     let status = loop {
         if let Some(st) = run.try_wait()? {
             break st;
         }
         let t = t0.elapsed().as_secs_f64();
-        for (pid, _, last, at) in rss.values_mut() {
+        for (pid, _, last, at, max) in rss.values_mut() {
             if let Some(kb) = vm_rss_kb(*pid) {
                 *last = kb;
                 *at = t;
+                *max = (*max).max(kb);
             }
         }
         if t >= next_minute {
-            sizes.push(RrdSize {
-                t_s: t,
-                bytes: size(),
-            });
+            sizes.push(size(t));
             next_minute += 60.0;
         }
         let _ = health.drain(|_| {});
         std::thread::sleep(Duration::from_secs(1));
     };
     let t_end = t0.elapsed().as_secs_f64();
-    sizes.push(RrdSize {
-        t_s: t_end,
-        bytes: size(),
-    });
+    sizes.push(size(t_end));
     let out = reader.join().unwrap_or_default();
     let summary = RunSummary::from_json(&out)
         .map_err(|e| failed(&format!("printed no summary ({e}, exit {status})")))?;
     let processes = rss
         .into_iter()
-        .map(|(name, (pid, start, end, span))| SoakProcess {
+        .map(|(name, (pid, start, end, span, max))| SoakProcess {
             deadline_misses: summary.loops.get(&name).map(|l| l.misses),
             rss_growth_mb_per_h: if span > 0.0 {
                 (end as f64 - start as f64) / 1024.0 / (span / 3600.0)
@@ -273,6 +283,7 @@ pub fn bench_soak(exe: &Path, dir: &Path, duration_s: f64) -> Result<SoakBench> 
             pid,
             rss_start_kb: start,
             rss_end_kb: end,
+            rss_max_kb: max,
             rss_span_s: span,
         })
         .collect();
@@ -300,7 +311,7 @@ impl SoakBench {
     /// A readable report.
     pub fn render(&self) -> String {
         let mut s = format!(
-            "valhil bench soak: one run of {:.0} s (the mission, then a hold), exit status {}\n{:<10} {:>8} {:>12} {:>12} {:>14} {:>8}\n",
+            "valhil bench soak: one run of {:.0} s (the mission, then a hold), exit status {}\n{:<10} {:>8} {:>12} {:>12} {:>12} {:>14} {:>8}\n",
             self.duration_s,
             self.exit_code
                 .map_or_else(|| "none (killed)".to_string(), |c| c.to_string()),
@@ -308,17 +319,19 @@ impl SoakBench {
             "pid",
             "RSS start kB",
             "RSS end kB",
+            "RSS max kB",
             "growth MB/h",
             "misses"
         );
         for p in &self.processes {
             let _ = writeln!(
                 s,
-                "{:<10} {:>8} {:>12} {:>12} {:>14.3} {:>8}",
+                "{:<10} {:>8} {:>12} {:>12} {:>12} {:>14.3} {:>8}",
                 p.name,
                 p.pid,
                 p.rss_start_kb,
                 p.rss_end_kb,
+                p.rss_max_kb,
                 p.rss_growth_mb_per_h,
                 p.deadline_misses
                     .map_or_else(|| "-".to_string(), |m| m.to_string())
@@ -339,7 +352,7 @@ impl SoakBench {
             self.rrd_bytes_per_min,
             self.rrd_size_per_minute
                 .iter()
-                .map(|r| format!("{:.0} s {} B", r.t_s, r.bytes))
+                .map(|r| format!("{:.0} s {} B in {} files", r.t_s, r.bytes, r.files))
                 .collect::<Vec<_>>()
                 .join(", ")
         );

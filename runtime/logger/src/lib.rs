@@ -27,7 +27,7 @@
 //! | `world/vehicle/arms` | `truth` | `LineStrips3D`: the four arms at their current lengths |
 //! | `world/vehicle/rotors` | `truth` | `Points3D`: the rotors at the arms' ends |
 //! | `world/path` | config | `LineStrips3D` and `Points3D` of the mission's waypoints (static) |
-//! | `world/trajectory` | `truth` | `LineStrips3D`: the path flown so far |
+//! | `world/trajectory` | `truth` | `LineStrips3D`: the path flown so far (at most [`MAX_TRAJECTORY_POINTS`]) |
 //!
 //! Timelines: `time`, the samples' own `CLOCK_MONOTONIC` stamps as a duration since the first
 //! sample the logger saw, and `sequence`, the producer's sequence number of each sample.
@@ -37,6 +37,7 @@ pub mod experiment;
 pub mod geometry;
 pub mod replay;
 pub mod schema;
+mod segments;
 
 pub use blueprint::blueprint;
 pub use geometry::{arm_strips, quaternion_zyx};
@@ -57,6 +58,7 @@ use valhil_core::ipc::samples::{
 use valhil_core::ipc::services::{SampleSubscriber, ServiceError, ServiceSet, Stream};
 
 use crate::schema::Channels;
+use crate::segments::Segments;
 
 /// The application id of valhil recordings in Rerun.
 pub const APP_ID: &str = "valhil";
@@ -109,6 +111,9 @@ pub struct LoggerOptions {
     pub batch: Duration,
     /// How often the recording is flushed to its sinks (file and viewer).
     pub flush: Duration,
+    /// Start a new file of the recording this often (`run.logger_segment_s`); `None`: one
+    /// file for the whole run.
+    pub segment: Option<Duration>,
 }
 
 impl LoggerOptions {
@@ -124,6 +129,7 @@ impl LoggerOptions {
             tick: Duration::from_millis(20),
             batch: Duration::from_secs(1),
             flush: Duration::from_secs(1),
+            segment: None,
         }
     }
 }
@@ -259,13 +265,82 @@ fn time_columns<T: Sample>(samples: &[T], t0: u64) -> (TimeColumn, TimeColumn) {
     (time, seq)
 }
 
-/// Trajectory points are kept at most this often (s of sample time).
+/// Trajectory points are kept at most this often (s of sample time), at first.
 const TRAJECTORY_STEP_NS: u64 = 50_000_000;
+
+/// The trajectory (`world/trajectory`, the path flown so far, logged whole every batch) holds
+/// at most this many points: when full, every other point is dropped and the spacing
+/// doubles. Without a bound a long run logged an ever longer line every second (an hour: 72 000
+/// points, 0.9 MB a batch), and the file grew with the square of the run's length.
+pub const MAX_TRAJECTORY_POINTS: usize = 2048;
+
+/// The path flown so far: a point every `step_ns` of sample time, at most
+/// [`MAX_TRAJECTORY_POINTS`] (then every other one is dropped and the step doubles).
+///
+/// ```
+/// use valhil_logger::{MAX_TRAJECTORY_POINTS, Trajectory};
+/// let mut t = Trajectory::new(10);
+/// for i in 0..100_000u64 {
+///     t.push(i * 10, [i as f32, 0.0, 0.0]);
+/// }
+/// assert!(t.points().len() <= MAX_TRAJECTORY_POINTS);
+/// assert!(t.points().len() > MAX_TRAJECTORY_POINTS / 2);
+/// // The whole path still: from the first point to near the last.
+/// assert_eq!(t.points()[0], [0.0, 0.0, 0.0]);
+/// assert!(t.points().last().unwrap()[0] > 99_000.0);
+/// ```
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    points: Vec<[f32; 3]>,
+    last_ns: Option<u64>,
+    step_ns: u64,
+}
+
+impl Trajectory {
+    /// An empty path, a point kept every `step_ns` at first.
+    pub fn new(step_ns: u64) -> Self {
+        Self {
+            points: Vec::new(),
+            last_ns: None,
+            step_ns: step_ns.max(1),
+        }
+    }
+
+    /// Offers the position at `t_ns`: kept when a step has passed since the last one kept.
+    pub fn push(&mut self, t_ns: u64, p: [f32; 3]) {
+        if self
+            .last_ns
+            .is_some_and(|l| t_ns < l.saturating_add(self.step_ns))
+        {
+            return;
+        }
+        if self.points.len() >= MAX_TRAJECTORY_POINTS {
+            let mut i = 0;
+            self.points.retain(|_| {
+                i += 1;
+                i % 2 == 1
+            });
+            self.step_ns = self.step_ns.saturating_mul(2);
+        }
+        self.last_ns = Some(t_ns);
+        self.points.push(p);
+    }
+
+    /// The points kept, oldest first.
+    pub fn points(&self) -> &[[f32; 3]] {
+        &self.points
+    }
+}
 
 /// The logger: subscribers, the recording and what is pending.
 pub struct Logger {
     rec: RecordingStream,
     rrd: PathBuf,
+    segments: Segments,
+    /// The live parameters' latest values, logged again at the start of every segment.
+    current_params: Vec<(String, f64)>,
+    waypoints_m: Vec<[f64; 2]>,
+    altitude_m: f64,
     state: ScalarStream<StateEstimate>,
     setpoint: ScalarStream<SetpointSample>,
     command: ScalarStream<ActuatorCommand>,
@@ -281,8 +356,7 @@ pub struct Logger {
     pending_params: Vec<ParamChange>,
     /// The start values, until they are logged (at the first send with a time origin).
     initial_params: Vec<(String, f64)>,
-    trajectory: Vec<[f32; 3]>,
-    last_trajectory_ns: Option<u64>,
+    trajectory: Trajectory,
     t0: Option<u64>,
     // Dropped last: the ports above belong to it.
     _services: ServiceSet,
@@ -316,12 +390,16 @@ impl Logger {
             services.subscriber::<OperatorCommand>(Stream::Operator)?,
             services.subscriber::<ParamChange>(Stream::Params)?,
         );
-        let rec = open_recording(opts)?;
+        let (rec, segments) = open_recording(opts)?;
         let (state, setpoint, command, feedback, truth, status, events, operator, params) =
             logger_streams;
         let logger = Self {
             rec,
             rrd: opts.rrd.clone(),
+            segments,
+            current_params: opts.params.clone(),
+            waypoints_m: opts.waypoints_m.clone(),
+            altitude_m: opts.altitude_m,
             state,
             setpoint,
             command,
@@ -336,23 +414,59 @@ impl Logger {
             pending_operator: Vec::new(),
             pending_params: Vec::new(),
             initial_params: opts.params.clone(),
-            trajectory: Vec::new(),
-            last_trajectory_ns: None,
+            trajectory: Trajectory::new(TRAJECTORY_STEP_NS),
             t0: None,
             _services: services,
         };
-        logger.log_static(opts)?;
+        blueprint()
+            .send(
+                &logger.rec,
+                rerun::blueprint::BlueprintActivation::default(),
+            )
+            .map_err(LoggerError::rec)?;
+        logger.log_scene()?;
         Ok(logger)
     }
 
-    fn log_static(&self, opts: &LoggerOptions) -> Result<(), LoggerError> {
+    /// The static scene: the axes and the mission's path.
+    fn log_scene(&self) -> Result<(), LoggerError> {
         let rec = &self.rec;
-        blueprint()
-            .send(rec, rerun::blueprint::BlueprintActivation::default())
-            .map_err(LoggerError::rec)?;
         rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
             .map_err(LoggerError::rec)?;
-        log_path(rec, &opts.waypoints_m, opts.altitude_m)
+        log_path(rec, &self.waypoints_m, self.altitude_m)
+    }
+
+    /// Finishes the recording's current file and goes on in the next one
+    /// ([`valhil_core::supervisor::summary::rrd_segment_path`]): what was sent so far is
+    /// flushed to the current file first, and the new one starts complete on its own (the
+    /// header and blueprint, the static scene, and every live parameter's current value at
+    /// the time now). Returns the new file. When it cannot be created the recording goes on in
+    /// the current one, and the error says why.
+    pub fn new_segment(&mut self) -> Result<PathBuf, LoggerError> {
+        // Into the current file first; a slow viewer's error does not matter here (the
+        // periodic flush reports it), and whatever is not flushed yet goes to the next file.
+        let _ = self.rec.flush_with_timeout(Duration::from_secs(2));
+        let path = self.segments.next()?;
+        self.log_scene()?;
+        if let Some(t0) = self.t0 {
+            let rec = &self.rec;
+            rec.set_duration_secs(
+                "time",
+                since(valhil_core::ipc::samples::now_ns(), t0) as f64 / 1e9,
+            );
+            // On `time` only: these values have no producer sequence number.
+            rec.disable_timeline("sequence");
+            for (key, value) in &self.current_params {
+                rec.log(param_entity(key), &rerun::Scalars::single(*value))
+                    .map_err(LoggerError::rec)?;
+            }
+        }
+        Ok(path)
+    }
+
+    /// Every file of the recording so far, the first one first.
+    pub fn segments(&self) -> Vec<PathBuf> {
+        self.segments.paths()
     }
 
     /// Takes every queued sample off every subscriber; returns how many.
@@ -438,13 +552,8 @@ impl Logger {
             .map_err(LoggerError::rec)?;
 
         for t in truth {
-            if self
-                .last_trajectory_ns
-                .is_none_or(|l| t.timestamp_ns >= l + TRAJECTORY_STEP_NS)
-            {
-                self.last_trajectory_ns = Some(t.timestamp_ns);
-                self.trajectory.push(t.position_m.map(|v| v as f32));
-            }
+            self.trajectory
+                .push(t.timestamp_ns, t.position_m.map(|v| v as f32));
         }
         rec.set_duration_secs("time", since(last.timestamp_ns, t0) as f64 / 1e9);
         rec.set_time_sequence("sequence", seq_i64(last.sequence));
@@ -469,10 +578,10 @@ impl Logger {
                 .with_colors([rerun::Color::from_rgb(40, 40, 40)]),
         )
         .map_err(LoggerError::rec)?;
-        if self.trajectory.len() >= 2 {
+        if self.trajectory.points().len() >= 2 {
             rec.log(
                 "world/trajectory",
-                &rerun::LineStrips3D::new([self.trajectory.clone()])
+                &rerun::LineStrips3D::new([self.trajectory.points().to_vec()])
                     .with_colors([rerun::Color::from_rgb(40, 160, 250)]),
             )
             .map_err(LoggerError::rec)?;
@@ -496,6 +605,10 @@ impl Logger {
             rec.set_time_sequence("sequence", seq_i64(p.sequence));
             rec.log(param_entity(p.key()), &rerun::Scalars::single(p.value))
                 .map_err(LoggerError::rec)?;
+            match self.current_params.iter_mut().find(|(k, _)| k == p.key()) {
+                Some((_, v)) => *v = p.value,
+                None => self.current_params.push((p.key().to_string(), p.value)),
+            }
         }
         Ok(())
     }
@@ -633,8 +746,23 @@ fn proxy_uri(url: &str) -> Result<rerun::external::re_uri::ProxyUri, LoggerError
     }
 }
 
-fn open_recording(opts: &LoggerOptions) -> Result<RecordingStream, LoggerError> {
-    open_sinks(Some(&opts.rrd), opts.connect.as_deref(), &opts.prefix)
+/// The run's recording: its file in segments ([`segments`]), and the viewer if one is asked
+/// for.
+fn open_recording(opts: &LoggerOptions) -> Result<(RecordingStream, Segments), LoggerError> {
+    create_parent(&opts.rrd)?;
+    let (file, segments) = segments::create(&opts.rrd)?;
+    let rec = with_sinks(Some(Box::new(file)), opts.connect.as_deref(), &opts.prefix)?;
+    Ok((rec, segments))
+}
+
+fn create_parent(rrd: &std::path::Path) -> Result<(), LoggerError> {
+    if let Some(parent) = rrd.parent()
+        && !parent.as_os_str().is_empty()
+    {
+        std::fs::create_dir_all(parent)
+            .map_err(|e| LoggerError::Recording(format!("creating {}: {e}", parent.display())))?;
+    }
+    Ok(())
 }
 
 /// A recording named `name` to the file `rrd` (its folder created), and/or streamed to a
@@ -647,35 +775,34 @@ pub(crate) fn open_sinks(
     let file = match rrd {
         None => None,
         Some(rrd) => {
-            if let Some(parent) = rrd.parent()
-                && !parent.as_os_str().is_empty()
-            {
-                std::fs::create_dir_all(parent).map_err(|e| {
-                    LoggerError::Recording(format!("creating {}: {e}", parent.display()))
-                })?;
-            }
-            Some(
+            create_parent(rrd)?;
+            Some(Box::new(
                 FileSink::new(rrd)
                     .map_err(|e| LoggerError::Recording(format!("{}: {e}", rrd.display())))?,
-            )
+            ) as Box<dyn LogSink>)
         }
     };
+    with_sinks(file, connect, name)
+}
+
+/// A recording named `name` to `file` and/or a viewer at `connect`; at least one of them.
+fn with_sinks(
+    file: Option<Box<dyn LogSink>>,
+    connect: Option<&str>,
+    name: &str,
+) -> Result<RecordingStream, LoggerError> {
     let builder = RecordingStreamBuilder::new(APP_ID).recording_name(name.to_string());
-    match (connect, file) {
-        (None, None) => Err(LoggerError::Recording(
-            "nowhere to record: give a file (--rrd) or a viewer (--connect)".into(),
-        )),
-        (None, Some(file)) => builder.set_sinks((file,)).map_err(LoggerError::rec),
-        (Some(url), file) => {
-            let uri = proxy_uri(url)?;
-            let viewer: Box<dyn LogSink> = Box::new(ViewerSink::new(GrpcSink::new(uri), url));
-            let sinks = match file {
-                Some(file) => vec![Box::new(file) as Box<dyn LogSink>, viewer],
-                None => vec![viewer],
-            };
-            builder.set_sinks(sinks).map_err(LoggerError::rec)
-        }
+    let mut sinks: Vec<Box<dyn LogSink>> = file.into_iter().collect();
+    if let Some(url) = connect {
+        let uri = proxy_uri(url)?;
+        sinks.push(Box::new(ViewerSink::new(GrpcSink::new(uri), url)));
     }
+    if sinks.is_empty() {
+        return Err(LoggerError::Recording(
+            "nowhere to record: give a file (--rrd) or a viewer (--connect)".into(),
+        ));
+    }
+    builder.set_sinks(sinks).map_err(LoggerError::rec)
 }
 
 /// Messages and flushes a [`ViewerSink`] hands to a viewer it has not reached yet: well below
@@ -801,6 +928,7 @@ pub fn run(
     let mut busy = Duration::ZERO;
     let mut last_batch = Instant::now();
     let mut last_flush = Instant::now();
+    let mut segment_start = Instant::now();
     let mut next_tick = Instant::now();
     loop {
         let stopping = stop.load(Ordering::SeqCst);
@@ -810,6 +938,14 @@ pub fn run(
             logger.send()?;
             sent = logger.received();
             last_batch = Instant::now();
+            if !stopping && opts.segment.is_some_and(|p| segment_start.elapsed() >= p) {
+                segment_start = Instant::now();
+                if let Err(e) = logger.new_segment() {
+                    eprintln!(
+                        "valhil-logger: warning: {e}; the recording goes on in its current file"
+                    );
+                }
+            }
         }
         if !stopping && last_flush.elapsed() >= opts.flush {
             // A viewer that is gone must not stop the file: report and go on.
@@ -868,6 +1004,7 @@ pub fn run(
     let busy_s = busy.as_secs_f64();
     let report = LoggerReport {
         rrd: logger.rrd().to_path_buf(),
+        segments: logger.segments(),
         samples,
         lost,
         unwritten,

@@ -167,6 +167,8 @@ fn main() -> Result<()> {
         })
         .collect();
     opts.batch = std::time::Duration::from_millis(args.batch_ms.max(1));
+    opts.segment = (cfg.run.logger_segment_s > 0.0)
+        .then(|| std::time::Duration::from_secs_f64(cfg.run.logger_segment_s));
 
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();

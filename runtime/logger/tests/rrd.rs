@@ -124,6 +124,16 @@ struct LoggerProc {
     lines: Receiver<String>,
 }
 
+impl Drop for LoggerProc {
+    /// A test that fails leaves no logger behind (after `stop` the child is reaped already).
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 fn spawn_logger(prefix: &str, rrd: &Path, extra: &[&str]) -> LoggerProc {
     let mut child = Command::new(logger_bin())
         .args(["--prefix", prefix, "--ready", "--json", "--rrd"])
@@ -284,6 +294,158 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Waits for a `flushed N` line with N at least `n` (the logger's `--progress`).
+fn wait_flushed(l: &LoggerProc, n: u64) {
+    loop {
+        let line = l
+            .lines
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the logger reports its flushes (--progress)");
+        let got: u64 = line
+            .strip_prefix("flushed ")
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("a progress line, not {line:?}"));
+        if got >= n {
+            return;
+        }
+    }
+}
+
+/// `run.logger_segment_s`: a recording longer than the period is written in segments
+/// (`seg.rrd`, `seg.2.rrd`, …), each one a complete file that rerun verifies, with the
+/// blueprint, the static scene and the live parameters' current values of its own, and
+/// together every sample once. With 0 the same recording is one file. Both loggers run side
+/// by side on the same samples.
+#[test]
+fn a_long_recording_is_written_in_segments_each_complete() {
+    let _one = serial();
+    let cli = rerun_cli();
+    let dir = scratch("logger-segments");
+    let mut loggers = Vec::new();
+    let mut publishers = Vec::new();
+    for (tag, period) in [("seg", "1.0"), ("one", "0")] {
+        let cfg = dir.join(format!("{tag}.toml"));
+        std::fs::write(&cfg, format!("[run]\nlogger_segment_s = {period}\n")).expect("config");
+        let prefix = format!("log{tag}{}", std::process::id());
+        let rrd = dir.join(format!("{tag}.rrd"));
+        // A stale later segment of an earlier recording of the same name: removed at the start.
+        std::fs::write(dir.join(format!("{tag}.9.rrd")), b"stale").expect("stale file");
+        let cfg_arg = cfg.to_str().expect("a UTF-8 path");
+        loggers.push((
+            tag,
+            rrd.clone(),
+            spawn_logger(&prefix, &rrd, &["--config", cfg_arg, "--progress"]),
+        ));
+        let services = test_services(&prefix);
+        let state = services
+            .publisher::<StateEstimate>(Stream::State)
+            .expect("state publisher");
+        let params = services
+            .publisher::<ParamChange>(Stream::Params)
+            .expect("params publisher");
+        publishers.push((services, state, params));
+    }
+    // Five rounds, each waiting for both loggers' next flush (at least a second apart): the
+    // recording spans over four seconds.
+    const ROUNDS: u64 = 5;
+    const PER_ROUND: u64 = 100;
+    let mut x = 0.0;
+    for round in 0..ROUNDS {
+        for (_, state, params) in &mut publishers {
+            for i in 0..PER_ROUND {
+                state
+                    .publish_stamped(StateEstimate {
+                        position_m: [x + i as f64, 0.0, 1.0],
+                        ..Default::default()
+                    })
+                    .expect("state");
+            }
+            if round == 1 {
+                params
+                    .publish_stamped(ParamChange::new("control.val.roll.kp", 9.0).expect("a key"))
+                    .expect("param");
+            }
+        }
+        x += PER_ROUND as f64;
+        for (_, _, l) in &loggers {
+            // The samples of this round, and the param change.
+            wait_flushed(l, (round + 1) * PER_ROUND + u64::from(round >= 1));
+        }
+    }
+    let mut files = Vec::new();
+    for (tag, rrd, l) in loggers {
+        let report = stop(l);
+        let segments: Vec<PathBuf> = report["segments"]
+            .as_array()
+            .unwrap_or_else(|| panic!("segments in {report}"))
+            .iter()
+            .map(|p| PathBuf::from(p.as_str().unwrap_or_default()))
+            .collect();
+        assert_eq!(segments.first(), Some(&rrd), "{report}");
+        assert!(
+            !dir.join(format!("{tag}.9.rrd")).exists(),
+            "stale segment kept"
+        );
+        files.push((tag, segments));
+    }
+    let (_, seg) = &files[0];
+    let (_, one) = &files[1];
+    assert!(seg.len() >= 3, "a segment a second over 4 s: {seg:?}");
+    assert_eq!(one.len(), 1, "logger_segment_s = 0: {one:?}");
+    for (tag, segments) in &files {
+        let mut rows = 0;
+        for (i, f) in segments.iter().enumerate() {
+            assert_eq!(
+                f,
+                &valhil_core::supervisor::summary::rrd_segment_path(
+                    &dir.join(format!("{tag}.rrd")),
+                    i as u32 + 1
+                )
+            );
+            // Complete: its footer written.
+            rerun(&cli, &["rrd", "verify"], f);
+            let stats = rerun(&cli, &["rrd", "stats"], f);
+            let stats = String::from_utf8_lossy(&stats.stdout).to_string();
+            assert!(
+                stats.contains("/container/"),
+                "the blueprint in {}: {stats}",
+                f.display()
+            );
+            let doc = dataframe(
+                &cli,
+                f,
+                &["vehicle/state/position_m/x", "params/control/val/roll/kp"],
+            );
+            assert!(
+                doc["static"]
+                    .as_array()
+                    .is_some_and(|s| s.iter().any(|e| e == "world")),
+                "the static scene in {}: {doc}",
+                f.display()
+            );
+            rows += doc["queried"]["vehicle/state/position_m/x"]
+                .as_u64()
+                .unwrap_or(0);
+            // The parameter's value is in every file, the change in every file after it.
+            assert!(
+                doc["queried"]["params/control/val/roll/kp"].as_u64() >= Some(1),
+                "{}: {doc}",
+                f.display()
+            );
+            if i >= 2 {
+                assert_eq!(
+                    doc["range"]["params/control/val/roll/kp"][2].as_f64(),
+                    Some(9.0),
+                    "{}: {doc}",
+                    f.display()
+                );
+            }
+        }
+        assert_eq!(rows, ROUNDS * PER_ROUND, "{tag}: every sample once");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The file is written as the run goes: a logger killed with SIGKILL leaves a file that
 /// rerun reads, with what was flushed before the kill, and that `rerun rrd optimize` completes.
 #[test]
@@ -319,9 +481,9 @@ fn killed_logger_leaves_a_readable_rrd() {
             break;
         }
     }
-    let mut child = logger.child;
-    signal(&child, libc::SIGKILL);
-    let _ = child.wait();
+    let mut logger = logger;
+    signal(&logger.child, libc::SIGKILL);
+    let _ = logger.child.wait();
 
     // Without the footer (written at a clean exit) `rerun rrd verify` refuses the file, but
     // rerun reads it, and `rerun rrd optimize` turns it into a complete one.
@@ -366,6 +528,12 @@ fn valhil_run_records_every_stream() {
     assert_eq!(
         summary["rrd"].as_str().map(PathBuf::from),
         Some(rrd.clone()),
+        "{summary}"
+    );
+    // Shorter than `run.logger_segment_s` (300 s): one file.
+    assert_eq!(
+        summary["rrd_segments"],
+        serde_json::json!([rrd_arg]),
         "{summary}"
     );
     // Every plant tick publishes a truth sample, and the logger was ready before the plant

@@ -26,6 +26,7 @@ fn a_short_soak_reports_every_field() {
         assert!(p["pid"].as_u64() > Some(0), "{p}");
         assert!(p["rss_start_kb"].as_u64() > Some(0), "{p}");
         assert!(p["rss_end_kb"].as_u64() > Some(0), "{p}");
+        assert!(p["rss_max_kb"].as_u64() >= p["rss_end_kb"].as_u64(), "{p}");
         assert!(p["rss_span_s"].as_f64() > Some(0.0), "{p}");
         assert!(p["rss_growth_mb_per_h"].as_f64().is_some(), "{p}");
         if name == "logger" {
@@ -40,6 +41,7 @@ fn a_short_soak_reports_every_field() {
     let sizes = r["rrd_size_per_minute"].as_array().expect("sizes");
     assert!(sizes.len() >= 2, "{r}");
     assert!(sizes.last().unwrap()["bytes"].as_u64() > Some(0), "{r}");
+    assert_eq!(sizes.last().unwrap()["files"], 1, "8 s: one file: {r}");
     assert!(r["rrd_bytes_per_min"].as_f64().is_some(), "{r}");
     assert!(r["summary"]["loops"]["control"].is_object(), "{r}");
 }

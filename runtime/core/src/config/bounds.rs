@@ -119,6 +119,7 @@ pub const RANGES: &[(&str, Range)] = &[
     ("run.trigger_timeout_s", r(0.0001, 1.0, "s")),
     ("run.max_restarts", r(0.0, 100.0, "")),
     ("run.restart_delay_s", r(0.0, 60.0, "s")),
+    ("run.logger_segment_s", r(0.0, 86_400.0, "s")),
     ("run.rates.plant_hz", r(1.0, 10_000.0, "Hz")),
     ("run.rates.sensors_hz", r(1.0, 10_000.0, "Hz")),
     ("run.rates.control_hz", r(1.0, 10_000.0, "Hz")),
@@ -459,6 +460,7 @@ pub fn check_bounded(cfg: &Config) -> Result<(), String> {
         ));
     }
     duration("run.restart_delay_s", run.restart_delay_s)?;
+    duration("run.logger_segment_s", run.logger_segment_s)?;
     duration("run.trigger_timeout_s", run.trigger_timeout_s)?;
     duration("plant.sensors.delay_s", cfg.plant.sensors.delay_s)?;
     duration(

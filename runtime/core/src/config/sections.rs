@@ -265,6 +265,10 @@ pub struct RunConfig {
     pub stop_on_crash: bool,
     /// Record the run with `valhil-logger` (a Rerun `.rrd` file next to the run folder).
     pub logger: bool,
+    /// The logger starts a new `.rrd` file (a segment: `<stem>.2.rrd`, `<stem>.3.rrd`, …) this
+    /// often (s), so that the index each file keeps in memory until it is finished stays
+    /// bounded; 0: one file for the whole run, whatever its length.
+    pub logger_segment_s: f64,
     /// Log the run's CAN traffic in candump format (a `.candump` file next to the run folder).
     pub candump: bool,
     /// Journal every node's ticks (tick times, inputs, what their devices gave them, outputs)
@@ -314,6 +318,7 @@ impl Default for RunConfig {
             restart_delay_s: 0.5,
             stop_on_crash: true,
             logger: true,
+            logger_segment_s: 300.0,
             candump: true,
             journal: false,
             fault_injection: true,

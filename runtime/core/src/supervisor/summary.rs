@@ -11,7 +11,7 @@
 //! it ([`ContractError`]), because a report without its counts cannot be trusted.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Deserializer, Serialize};
 use valhil_plant::params::Airframe;
@@ -293,8 +293,13 @@ pub struct RunSummary {
     #[serde(default)]
     pub journal_figures: Vec<JournalFigures>,
     /// The Rerun recording, when the logger ran (`valhil-logger`, `[run] logger`), also when
-    /// it is only partly written (see [`Self::rrd_status`]).
+    /// it is only partly written (see [`Self::rrd_status`]): its first segment, when it is in
+    /// several (see [`Self::rrd_segments`]).
     pub rrd: Option<PathBuf>,
+    /// Every file of the recording, [`Self::rrd`] first, when the logger started a new one
+    /// every `run.logger_segment_s` ([`rrd_segment_path`]); empty when there is no recording.
+    #[serde(default)]
+    pub rrd_segments: Vec<PathBuf>,
     /// What the recording holds, when the logger ran: `complete`, `partial` (the logger died
     /// or was killed before its report, or could not write everything: a full disk) or
     /// `missing` (no file at all).
@@ -401,6 +406,58 @@ pub fn faults_of(events: &[EventRecord]) -> Vec<FaultRecord> {
         }
     }
     out
+}
+
+/// The file of segment `n` (from 1) of the recording `rrd`: `rrd` itself for the first, then
+/// `<stem>.<n>.rrd` next to it. The logger starts a new segment every `run.logger_segment_s`,
+/// each a complete Rerun file of the same recording (its footer holds an index of its chunks,
+/// kept in memory until the file is finished: one file for a whole hour would keep the index of
+/// some 600 000 chunks, about 0.9 GB).
+///
+/// ```
+/// use std::path::Path;
+/// use valhil_core::supervisor::summary::rrd_segment_path;
+/// let rrd = Path::new("runs/20261217T065549Z-val.rrd");
+/// assert_eq!(rrd_segment_path(rrd, 1), rrd);
+/// assert_eq!(rrd_segment_path(rrd, 2), Path::new("runs/20261217T065549Z-val.2.rrd"));
+/// ```
+pub fn rrd_segment_path(rrd: &Path, n: u32) -> PathBuf {
+    if n <= 1 {
+        return rrd.to_path_buf();
+    }
+    let stem = rrd.file_stem().unwrap_or_default().to_string_lossy();
+    let ext = rrd
+        .extension()
+        .map_or_else(String::new, |e| format!(".{}", e.to_string_lossy()));
+    rrd.with_file_name(format!("{stem}.{n}{ext}"))
+}
+
+/// The files of the recording `rrd` that exist, in order: segment 1 (`rrd`), 2, … up to the
+/// first one missing. Empty when `rrd` itself does not exist.
+pub fn rrd_segment_paths(rrd: &Path) -> Vec<PathBuf> {
+    (1..)
+        .map(|n| rrd_segment_path(rrd, n))
+        .take_while(|p| p.exists())
+        .collect()
+}
+
+/// The command that opens a recording in the viewer: `rerun FILE`, or for a recording in
+/// several segments the viewer given them all (one recording: they share its id).
+///
+/// ```
+/// use std::path::PathBuf;
+/// use valhil_core::supervisor::summary::rerun_command;
+/// assert_eq!(rerun_command(&[PathBuf::from("r/a.rrd")]), "rerun r/a.rrd");
+/// let two = [PathBuf::from("r/a.rrd"), PathBuf::from("r/a.2.rrd")];
+/// assert_eq!(rerun_command(&two), "rerun r/a.rrd r/a.2.rrd");
+/// ```
+pub fn rerun_command(segments: &[PathBuf]) -> String {
+    let mut s = "rerun".to_string();
+    for p in segments {
+        s += " ";
+        s += &p.display().to_string();
+    }
+    s
 }
 
 /// What a run's `.rrd` file holds.
@@ -553,18 +610,29 @@ impl RunSummary {
                 rrd.display()
             );
         } else if let Some(rrd) = &self.rrd {
+            let one = [rrd.clone()];
+            let files: &[PathBuf] = if self.rrd_segments.is_empty() {
+                &one
+            } else {
+                &self.rrd_segments
+            };
             s += &format!(
-                "  recording{}: {} ({} samples, {} lost; view it with `rerun {}`)\n",
+                "  recording{}: {}{} ({} samples, {} lost; view it with `{}`)\n",
                 match self.rrd_status {
                     Some(RrdStatus::Partial) => " (partial)",
                     _ => "",
                 },
                 rrd.display(),
+                if files.len() > 1 {
+                    format!(" and {} more segments", files.len() - 1)
+                } else {
+                    String::new()
+                },
                 self.logger_samples
                     .map_or_else(|| "?".to_string(), |n| n.to_string()),
                 self.logger_lost_samples
                     .map_or_else(|| "?".to_string(), |n| n.to_string()),
-                rrd.display()
+                rerun_command(files)
             );
         }
         s
@@ -798,8 +866,11 @@ pub struct StreamCount {
 /// read by the supervisor with [`LoggerReport::from_json`]).
 #[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
 pub struct LoggerReport {
-    /// The file written.
+    /// The file written: the first segment, when the recording is in several.
     pub rrd: PathBuf,
+    /// Every file written, [`Self::rrd`] first: one per `run.logger_segment_s`
+    /// ([`rrd_segment_path`]).
+    pub segments: Vec<PathBuf>,
     /// Samples logged, all streams.
     pub samples: u64,
     /// Samples lost, all streams: the subscribers' lost counts plus [`Self::unwritten`].
@@ -828,12 +899,12 @@ impl LoggerReport {
     ///
     /// ```
     /// use valhil_core::supervisor::summary::LoggerReport;
-    /// let r = LoggerReport::from_json(r#"{"rrd":"a.rrd","samples":3,"lost":0,"unwritten":0,
+    /// let r = LoggerReport::from_json(r#"{"rrd":"a.rrd","segments":["a.rrd"],"samples":3,"lost":0,"unwritten":0,
     ///     "file_error":null,"streams":[],"elapsed_s":1.0,"busy_s":0.25,
     ///     "throughput_samples_per_busy_s":12.0,"a_newer_figure":1}"#).unwrap();
     /// assert_eq!(r.samples, 3);
     /// assert_eq!(r.busy_pct(), Some(25.0));
-    /// let e = LoggerReport::from_json(r#"{"rrd":"a.rrd","lost":0}"#).unwrap_err();
+    /// let e = LoggerReport::from_json(r#"{"rrd":"a.rrd","segments":[],"lost":0}"#).unwrap_err();
     /// assert!(e.to_string().contains("missing field `samples`"), "{e}");
     /// ```
     pub fn from_json(json: &str) -> Result<Self, ContractError> {
@@ -890,7 +961,13 @@ impl LoggerReport {
                 .as_ref()
                 .map(|e| format!(": {e}"))
                 .unwrap_or_default(),
-            self.rrd.display()
+            if self.segments.len() > 1 {
+                rerun_command(&self.segments)
+                    .trim_start_matches("rerun ")
+                    .to_string()
+            } else {
+                self.rrd.display().to_string()
+            }
         )
     }
 }
@@ -963,6 +1040,7 @@ mod tests {
             journals: Vec::new(),
             journal_figures: Vec::new(),
             rrd: Some("/tmp/x.rrd".into()),
+            rrd_segments: vec!["/tmp/x.rrd".into()],
             rrd_status: Some(RrdStatus::Partial),
             logger_samples: Some(1_000_000),
             logger_lost_samples: Some(4),
@@ -1020,6 +1098,7 @@ mod tests {
     fn report() -> LoggerReport {
         LoggerReport {
             rrd: "/tmp/x.rrd".into(),
+            segments: vec!["/tmp/x.rrd".into()],
             samples: 10,
             lost: 1,
             unwritten: 0,
@@ -1041,6 +1120,7 @@ mod tests {
     fn the_rendered_summary_names_the_recording_and_its_status() {
         let mut s = summary();
         s.rrd = Some(PathBuf::from("/r/run.rrd"));
+        s.rrd_segments = vec![PathBuf::from("/r/run.rrd")];
         s.rrd_status = Some(RrdStatus::Partial);
         let partial = s.render();
         assert!(
@@ -1058,6 +1138,20 @@ mod tests {
         let whole = s.render();
         assert!(whole.contains("recording: /r/run.rrd ("), "{whole}");
         assert!(whole.contains("view it with `rerun /r/run.rrd`"), "{whole}");
+        s.rrd_segments = vec![
+            PathBuf::from("/r/run.rrd"),
+            PathBuf::from("/r/run.2.rrd"),
+            PathBuf::from("/r/run.3.rrd"),
+        ];
+        let three = s.render();
+        assert!(
+            three.contains("recording: /r/run.rrd and 2 more segments ("),
+            "{three}"
+        );
+        assert!(
+            three.contains("view it with `rerun /r/run.rrd /r/run.2.rrd /r/run.3.rrd`"),
+            "{three}"
+        );
     }
 
     /// A summary serialised and read back is the same summary, and serialises to the same
@@ -1126,6 +1220,7 @@ mod tests {
             "journals",
             "journal_figures",
             "rrd",
+            "rrd_segments",
             "rrd_status",
             "logger_samples",
             "logger_lost_samples",
@@ -1167,7 +1262,7 @@ mod tests {
         let json = serde_json::to_string(&r).unwrap();
         assert_eq!(
             json,
-            r#"{"rrd":"/tmp/x.rrd","samples":10,"lost":1,"unwritten":0,"file_error":null,"streams":[{"stream":"state","received":10,"lost":1}],"elapsed_s":2.0,"busy_s":0.5,"throughput_samples_per_busy_s":20.0}"#
+            r#"{"rrd":"/tmp/x.rrd","segments":["/tmp/x.rrd"],"samples":10,"lost":1,"unwritten":0,"file_error":null,"streams":[{"stream":"state","received":10,"lost":1}],"elapsed_s":2.0,"busy_s":0.5,"throughput_samples_per_busy_s":20.0}"#
         );
         assert_eq!(LoggerReport::from_json(&json).unwrap(), r);
         assert_eq!(r.busy_pct(), Some(25.0));

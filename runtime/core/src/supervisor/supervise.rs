@@ -907,6 +907,11 @@ pub fn run(opts: &RunOptions, stop: Arc<AtomicBool>) -> Result<RunSummary> {
             .collect(),
         journals: journals_in(&run_dir),
         run_dir,
+        rrd_segments: match (&report, &rrd) {
+            (Some(r), _) if !r.segments.is_empty() => r.segments.clone(),
+            (_, Some(p)) => super::summary::rrd_segment_paths(p),
+            _ => Vec::new(),
+        },
         rrd,
         rrd_status,
         logger_samples: report.as_ref().map(|r| r.samples),
