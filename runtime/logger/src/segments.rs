@@ -4,9 +4,9 @@
 //!
 //! Why: Rerun's file writer keeps an index entry of every chunk it wrote (the file's footer,
 //! written when the file is finished) in memory. The logger sends a chunk per scalar per
-//! batch, some 180 a second, so a single file for an hour grew the logger by about 0.9 GB
-//! (docs/benchmarks.md, the soak). A segment is finished, its footer written and its index
-//! freed, every `run.logger_segment_s`.
+//! batch, some 180 a second, and an entry costs about 1.3 kB: a single file grew the logger
+//! by 16 to 18 MB a minute, about 1 GB an hour (docs/benchmarks.md, the soak). A segment is
+//! finished, its footer written and its index freed, every `run.logger_segment_s`.
 //!
 //! Each segment is a complete recording file on its own: it starts with the recording's
 //! header (`SetStoreInfo`) and the blueprint, replayed by this sink from what it saw first,

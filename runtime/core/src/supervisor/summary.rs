@@ -412,7 +412,7 @@ pub fn faults_of(events: &[EventRecord]) -> Vec<FaultRecord> {
 /// `<stem>.<n>.rrd` next to it. The logger starts a new segment every `run.logger_segment_s`,
 /// each a complete Rerun file of the same recording (its footer holds an index of its chunks,
 /// kept in memory until the file is finished: one file for a whole hour would keep the index of
-/// some 600 000 chunks, about 0.9 GB).
+/// some 600 000 chunks, about 1 GB).
 ///
 /// ```
 /// use std::path::Path;
