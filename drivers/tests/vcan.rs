@@ -19,7 +19,7 @@ use socketcan::{
     CanDataFrame, CanErrorFrame, CanRemoteFrame, CanSocket, EmbeddedFrame, Socket, StandardId,
 };
 use valhil_drivers::can::socketcan_bus::SocketCanBus;
-use valhil_drivers::can::{BusOptions, CanBus, open_bus};
+use valhil_drivers::can::{BusOptions, CanBus, monotonic_ns, open_bus};
 
 const IFACE: &str = "vcan0";
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -89,6 +89,48 @@ fn vcan_blocking_receive_wakes_up() {
 fn vcan_timestamps_are_monotonic() {
     let _one = exclusive();
     common::timestamps_are_monotonic(vcan);
+}
+
+/// The receive stamp is the kernel's, not the read's: a frame that waited in the socket's
+/// queue is stamped before the read began (the stamp taken at the read, as before, fails
+/// this), and not before it was sent. The 1 ms allowance is for turning the kernel's
+/// wall-clock stamp into `CLOCK_MONOTONIC`, not a latency bound.
+#[test]
+fn vcan_receive_stamp_is_the_kernels_not_the_read() {
+    let _one = exclusive();
+    let mut a = vcan();
+    let mut b = vcan();
+    let before_send = monotonic_ns();
+    a.send(&common::frame(0x1234, &[7])).unwrap();
+    // Readable: the kernel has queued the frame, and stamped it.
+    b.wait_readable(common::ARRIVES).unwrap();
+    let queued = monotonic_ns();
+    // The frame waits in the queue for 20 ms: not to synchronise (it is there), but so that
+    // a stamp taken at the read would be visibly later than the queueing.
+    while monotonic_ns() < queued + 20_000_000 {
+        std::hint::spin_loop();
+    }
+    let read_from = monotonic_ns();
+    let f = b
+        .try_recv_timestamped()
+        .unwrap()
+        .expect("the frame poll(2) said was queued");
+    assert_eq!(f.frame.data(), &[7]);
+    assert!(
+        f.timestamp_ns < read_from,
+        "stamped at {} ns, the read began at {read_from} ns: the stamp is the read's",
+        f.timestamp_ns
+    );
+    assert!(
+        f.timestamp_ns + 1_000_000 >= before_send,
+        "stamped at {} ns, sent at {before_send} ns",
+        f.timestamp_ns
+    );
+    assert_eq!(
+        b.read_stamped_frames(),
+        0,
+        "a frame came without SO_TIMESTAMPNS"
+    );
 }
 
 #[test]

@@ -186,8 +186,8 @@ pub struct BusStats {
 /// A received frame with the time it was stamped, in `CLOCK_MONOTONIC` nanoseconds.
 ///
 /// Which instant the stamp marks depends on the backend: the sender's send time for `shm` and
-/// `loopback` (carried with the frame), the moment the frame was read from the socket for
-/// `socketcan`. Use [`candump::monotonic_to_unix_us`] to turn it into wall-clock time for a log.
+/// `loopback` (carried with the frame), the kernel's receive stamp for `socketcan` (when the
+/// frame entered the socket layer, `SO_TIMESTAMPNS`, in `CLOCK_MONOTONIC`). Use [`candump::monotonic_to_unix_us`] to turn it into wall-clock time for a log.
 #[derive(Clone, Copy, PartialEq, Eq, Debug, Default)]
 pub struct TimestampedFrame {
     /// The frame.

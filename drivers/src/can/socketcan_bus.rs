@@ -9,7 +9,14 @@
 //!   (`ENOBUFS`) is reported as an error the caller may retry.
 //! - All error classes are enabled in the error mask; error frames are counted in
 //!   [`BusStats::error_frames`] and never returned as data.
-//! - Receive timestamps are taken (`CLOCK_MONOTONIC`) when a frame is read from the socket.
+//! - Receive timestamps are the kernel's (`SO_TIMESTAMPNS`: when the frame entered the
+//!   socket layer, before it waited in the socket's queue), turned from the wall clock the
+//!   kernel stamps with into `CLOCK_MONOTONIC` ([`KernelClock`]). So a frame's age includes its
+//!   wait for a reader: the end-to-end latency of a run starts where the frame arrived, not
+//!   where the sensors node got round to it. A frame that comes without the control message
+//!   is stamped when it is read and counted ([`SocketCanBus::read_stamped_frames`]).
+//!   Tested in the vcan VM suite only (`drivers/tests/vcan.rs`): this machine's kernel has no
+//!   CAN.
 //! - Kernel receive-queue drops are not counted in [`BusStats::overruns`] (that would need
 //!   `SO_RXQ_OVFL` control messages).
 //!
@@ -28,7 +35,7 @@
 use std::ffi::CString;
 use std::io;
 use std::os::fd::AsRawFd;
-use std::time::Duration;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use socketcan::{
     CanDataFrame, CanFilter, CanFrame as KernelFrame, CanSocket, EmbeddedFrame, ExtendedId, Id,
@@ -77,6 +84,91 @@ pub struct SocketCanBus {
     socket: CanSocket,
     stats: BusStats,
     last_send_ns: Option<u64>,
+    clock: KernelClock,
+    /// The newest receive stamp handed out: stamps never go back (queue order).
+    last_rx_ns: u64,
+    /// Frames that came without the kernel's stamp, stamped when read.
+    read_stamped: u64,
+}
+
+/// The oldest a kernel receive stamp may make a frame, against the moment it is read: a
+/// frame older than this is taken as a wall-clock step between the offset's refreshes (the
+/// kernel stamps on `CLOCK_REALTIME`), and given this age.
+pub const MAX_QUEUE_AGE_NS: u64 = 1_000_000_000;
+
+/// Turns the kernel's receive stamps (`CLOCK_REALTIME`, what `SO_TIMESTAMPNS` reports) into
+/// `CLOCK_MONOTONIC`, the clock every bus stamps with: `CLOCK_REALTIME - CLOCK_MONOTONIC`,
+/// read back to back (the tightest of three readings) and read again every second so that a
+/// step of the wall clock (NTP, `date -s`) is followed. Written by hand: no maintained crate
+/// converts between the two clocks.
+#[derive(Debug, Clone, Copy)]
+pub struct KernelClock {
+    offset_ns: i128,
+    measured_at_ns: u64,
+}
+
+impl KernelClock {
+    /// How often the offset is read again.
+    pub const REFRESH_NS: u64 = 1_000_000_000;
+
+    /// The offset read now.
+    pub fn now() -> Self {
+        let mut best: Option<(u64, i128, u64)> = None;
+        for _ in 0..3 {
+            let m1 = monotonic_ns();
+            let r = realtime_ns();
+            let m2 = monotonic_ns();
+            let spread = m2.saturating_sub(m1);
+            if best.is_none_or(|(s, _, _)| spread < s) {
+                best = Some((spread, r - (i128::from(m1) + i128::from(spread / 2)), m2));
+            }
+        }
+        let (_, offset_ns, measured_at_ns) = best.unwrap_or((0, 0, monotonic_ns()));
+        Self {
+            offset_ns,
+            measured_at_ns,
+        }
+    }
+
+    /// The `CLOCK_MONOTONIC` instant of wall-clock time `t`, clamped to
+    /// `[read_ns - MAX_QUEUE_AGE_NS, read_ns]` (a frame cannot arrive after it was read).
+    ///
+    /// ```
+    /// use std::time::{Duration, SystemTime};
+    /// use valhil_drivers::can::{monotonic_ns, socketcan_bus::KernelClock};
+    /// let clock = KernelClock::now();
+    /// // Stamped by the kernel 2 ms before now, on the wall clock; read after that.
+    /// let t = SystemTime::now() - Duration::from_millis(2);
+    /// let read_ns = monotonic_ns();
+    /// let mono = clock.to_monotonic_ns(t, read_ns);
+    /// assert!(mono < read_ns && read_ns - mono <= 1_000_000_000);
+    /// // A stamp from the future (a clock step) is the read time.
+    /// let later = SystemTime::now() + Duration::from_secs(60);
+    /// assert_eq!(clock.to_monotonic_ns(later, read_ns), read_ns);
+    /// ```
+    pub fn to_monotonic_ns(&self, t: SystemTime, read_ns: u64) -> u64 {
+        let wall_ns = match t.duration_since(UNIX_EPOCH) {
+            Ok(d) => d.as_nanos() as i128,
+            Err(_) => 0,
+        };
+        let mono = wall_ns - self.offset_ns;
+        let lo = i128::from(read_ns.saturating_sub(MAX_QUEUE_AGE_NS));
+        mono.clamp(lo, i128::from(read_ns)) as u64
+    }
+
+    /// Reads the offset again when it is over [`Self::REFRESH_NS`] old at `now_ns`.
+    pub fn refresh(&mut self, now_ns: u64) {
+        if now_ns.saturating_sub(self.measured_at_ns) >= Self::REFRESH_NS {
+            *self = Self::now();
+        }
+    }
+}
+
+/// `CLOCK_REALTIME` in nanoseconds since the Unix epoch.
+fn realtime_ns() -> i128 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i128)
 }
 
 impl SocketCanBus {
@@ -131,6 +223,9 @@ impl SocketCanBus {
         socket
             .set_error_filter_accept_all()
             .map_err(|e| io_err("enabling error frames", e))?;
+        socket
+            .set_recv_timestamp(true)
+            .map_err(|e| io_err("enabling receive timestamps (SO_TIMESTAMPNS)", e))?;
         // Pass extended data frames only: EFF set, RTR clear.
         let mask = libc::CAN_EFF_FLAG | libc::CAN_RTR_FLAG;
         socket
@@ -141,7 +236,16 @@ impl SocketCanBus {
             socket,
             stats: BusStats::default(),
             last_send_ns: None,
+            clock: KernelClock::now(),
+            last_rx_ns: 0,
+            read_stamped: 0,
         })
+    }
+
+    /// Frames received without the kernel's receive stamp, stamped when they were read
+    /// instead (0 on a kernel that delivers `SO_TIMESTAMPNS`, as every Linux since 2.6.22).
+    pub fn read_stamped_frames(&self) -> u64 {
+        self.read_stamped
     }
 
     /// The interface name.
@@ -161,13 +265,25 @@ impl SocketCanBus {
     /// Reads frames until a data frame or an empty socket; error frames are counted.
     fn read_nonblocking(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
         loop {
-            let frame = match self.socket.read_frame() {
+            let (frame, stamps) = match self.socket.read_frame_with_timestamps() {
                 Ok(f) => f,
                 Err(e) if e.kind() == io::ErrorKind::WouldBlock => return Ok(None),
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
                 Err(e) => return Err(self.io_error("reading a frame", e)),
             };
-            let timestamp_ns = monotonic_ns();
+            let read_ns = monotonic_ns();
+            self.clock.refresh(read_ns);
+            let arrived_ns = match stamps.socket {
+                Some(t) => self.clock.to_monotonic_ns(t, read_ns),
+                None => {
+                    self.read_stamped += 1;
+                    read_ns
+                }
+            };
+            // Queue order: a later frame never gets an earlier stamp (the offset's
+            // refresh may move by a few nanoseconds).
+            let timestamp_ns = arrived_ns.max(self.last_rx_ns.min(read_ns));
+            self.last_rx_ns = timestamp_ns;
             match frame {
                 KernelFrame::Data(data) => match (data.id(), CanFrame::new(0, data.data())) {
                     (Id::Extended(id), Ok(f)) => {
@@ -238,7 +354,7 @@ impl CanBus for SocketCanBus {
         }
     }
 
-    /// Reads the socket without blocking; the frame is stamped when it is read.
+    /// Reads the socket without blocking; the frame carries the kernel's receive stamp.
     fn try_recv_timestamped(&mut self) -> Result<Option<TimestampedFrame>, CanError> {
         self.read_nonblocking()
     }
@@ -285,6 +401,45 @@ mod tests {
             assert!(msg.contains("vcan0"), "{msg}");
             assert!(msg.contains("address family not supported"), "{msg}");
         }
+    }
+
+    #[test]
+    fn the_kernel_clock_maps_the_wall_clock_onto_the_monotonic_one() {
+        let clock = KernelClock::now();
+        let m1 = monotonic_ns();
+        let t = SystemTime::now();
+        let m2 = monotonic_ns();
+        // Read 10 ms later: no clamp. 1 ms is the allowance for the conversion.
+        let mono = clock.to_monotonic_ns(t, m2 + 10_000_000);
+        assert!(
+            mono + 1_000_000 >= m1 && mono <= m2 + 1_000_000,
+            "{m1} {mono} {m2}"
+        );
+        // 10 s in the queue is taken as a clock step: the age is capped.
+        let old = t - Duration::from_secs(10);
+        assert_eq!(clock.to_monotonic_ns(old, m2), m2 - MAX_QUEUE_AGE_NS);
+        // Before the epoch (a broken wall clock): the cap, not a panic or a wrap.
+        assert_eq!(clock.to_monotonic_ns(UNIX_EPOCH, m2), m2 - MAX_QUEUE_AGE_NS);
+        assert_eq!(clock.to_monotonic_ns(t, 0), 0);
+    }
+
+    #[test]
+    fn the_kernel_clock_is_read_again_after_a_second() {
+        let stale = KernelClock {
+            offset_ns: 0,
+            measured_at_ns: 0,
+        };
+        let mut c = stale;
+        c.refresh(KernelClock::REFRESH_NS - 1);
+        assert_eq!(c.offset_ns, 0, "refreshed early");
+        c.refresh(KernelClock::REFRESH_NS);
+        // The real offset is the time since the epoch, minus the time since boot: decades.
+        assert!(
+            c.offset_ns > 1_000_000_000 * 3600 * 24 * 365,
+            "{}",
+            c.offset_ns
+        );
+        assert!(c.measured_at_ns > 0);
     }
 
     #[test]

@@ -101,8 +101,8 @@ pub struct SourceStamp {
     /// `now_ns` of the call that read it.
     pub received_ns: u64,
     /// The bus stamp ([`crate::can::TimestampedFrame::timestamp_ns`]) of the frame that
-    /// completed the transfer: its send time on the `shm` bus, the moment it was read from the
-    /// socket on SocketCAN. Where the end-to-end latency of a HIL run starts.
+    /// completed the transfer: its send time on the `shm` bus, the kernel's receive stamp on
+    /// SocketCAN. Where the end-to-end latency of a HIL run starts.
     pub frame_ns: u64,
 }
 

@@ -1,8 +1,8 @@
 //! The sensors node: decodes the AHRS and GNSS frames on the bus into a state estimate.
 //!
 //! Each estimate carries, as `source_timestamp_ns`, the bus stamp of the frame that completed
-//! the AHRS solution it holds (the sender's send time on the `shm` bus, the moment the frame
-//! was read from the socket on SocketCAN): where the end-to-end latency of a run starts.
+//! the AHRS solution it holds (the sender's send time on the `shm` bus, the kernel's receive
+//! stamp on SocketCAN): where the end-to-end latency of a run starts.
 //!
 //! On its timer (`run.schedule = "timer"`) the node publishes an estimate at every tick at
 //! which the sources are fresh, new or not. Triggered, it waits on the bus for the next AHRS
