@@ -125,9 +125,11 @@ fn sensors_publish_once_per_ahrs_solution_with_its_frame_stamp() {
 
 /// The control node in a thread of its own, triggered by `state` over iceoryx2: each state
 /// published (the test waits for the command it causes before publishing the next) gives
-/// exactly one command, which carries that state's stamp, sequence and source stamp. No tick
-/// runs on its deadline meanwhile (the trigger timeout is 1 s, and a tick without a new state
-/// would find it stale after 100 ms and command nothing anyway).
+/// exactly one command, which carries that state's stamp, sequence and source stamp (each a
+/// fresh AHRS stamp: control refuses a state from a solution older than the sensors' AHRS
+/// timeout). No tick runs on its deadline meanwhile (the trigger timeout is 1 s, and a tick
+/// without a new state would find it stale and command nothing anyway). Every wait is
+/// bounded: a node that stops commanding fails the test instead of hanging it.
 #[test]
 fn a_triggered_control_node_ticks_once_per_state_and_keeps_the_stamps() {
     let prefix = format!("trig-control-{}", std::process::id());
@@ -156,10 +158,16 @@ fn a_triggered_control_node_ticks_once_per_state_and_keeps_the_stamps() {
     // nobody. Publish the first state again until its command arrives.
     let mut got: Vec<ActuatorCommand> = Vec::new();
     let mut sent: Vec<StateEstimate> = Vec::new();
+    let mut tries = 0;
     let first = loop {
+        tries += 1;
+        assert!(
+            tries <= 100,
+            "no command for the first state in 100 tries of 200 ms"
+        );
         let s = state
             .publish_stamped(StateEstimate {
-                source_timestamp_ns: 42,
+                source_timestamp_ns: now_ns(),
                 ..StateEstimate::default()
             })
             .unwrap();
@@ -175,7 +183,7 @@ fn a_triggered_control_node_ticks_once_per_state_and_keeps_the_stamps() {
     for k in 0..50u64 {
         let s = state
             .publish_stamped(StateEstimate {
-                source_timestamp_ns: 1_000 + k,
+                source_timestamp_ns: now_ns(),
                 attitude_rad: [0.01 * k as f64, 0.0, 0.0],
                 ..StateEstimate::default()
             })
@@ -184,7 +192,10 @@ fn a_triggered_control_node_ticks_once_per_state_and_keeps_the_stamps() {
         state_wake.wake().unwrap();
         // Wait for this state's command (wakes for earlier ones are skipped).
         loop {
-            assert!(command_wait.wait(Duration::from_secs(30)).unwrap() || !node.is_finished());
+            assert!(
+                command_wait.wait(Duration::from_secs(30)).unwrap(),
+                "no command within 30 s of state {k}"
+            );
             let _ = commands.drain(|c| got.push(*c));
             if got.last().is_some_and(|c| c.state_sequence == s.sequence) {
                 break;

@@ -63,7 +63,11 @@ fn to_ctl_state(s: &StateEstimate) -> CtlState {
 }
 
 /// The mission and the flight controller. It commands nothing until a state estimate at most
-/// [`STATE_STALE_NS`] old is at hand; the mission (and the integrators) start when the
+/// [`STATE_STALE_NS`] old is at hand, computed from an AHRS solution no older than the
+/// sensors' own bound (`run.sensor_reader.ahrs_timeout_ms`, judged by the estimate's
+/// `source_timestamp_ns`: on its timer the sensors node republishes the last estimate while
+/// the AHRS is fresh, so the publish stamp alone made a lost AHRS look 50 ms younger than it
+/// was, and the vehicle flew blind for up to 200 ms); the mission (and the integrators) start when the
 /// actuators' feedback first reports armed; before that the setpoint holds the estimated
 /// position.
 ///
@@ -79,6 +83,8 @@ pub struct ControlNode {
     mission: Mission,
     dt_s: f64,
     measured_dt: bool,
+    /// The oldest AHRS solution a state may come from (`run.sensor_reader.ahrs_timeout_ms`).
+    source_stale_ns: u64,
     last_update_ns: Option<u64>,
     identity: ControlIdentity,
     last_state: Option<StateEstimate>,
@@ -107,6 +113,7 @@ impl Node for ControlNode {
             mission: Mission::new(cfg.mission.clone())?,
             dt_s: 1.0 / cfg.run.rates.control_hz,
             measured_dt: schedule_of(cfg, NodeName::Control) == Schedule::Triggered,
+            source_stale_ns: (cfg.run.sensor_reader.ahrs_timeout_ms * 1e6) as u64,
             last_update_ns: None,
             identity,
             last_state: None,
@@ -142,7 +149,13 @@ impl Node for ControlNode {
         let Some(state) = self.last_state else {
             return Ok(None);
         };
-        if now.saturating_sub(state.timestamp_ns) > STATE_STALE_NS {
+        // Stale: published too long ago (the sensors node stopped), or computed from an AHRS
+        // solution older than the sensors accept (a state without provenance, 0, is judged by
+        // its publish stamp alone).
+        if now.saturating_sub(state.timestamp_ns) > STATE_STALE_NS
+            || (state.source_timestamp_ns != 0
+                && now.saturating_sub(state.source_timestamp_ns) > self.source_stale_ns)
+        {
             return Ok(None);
         }
         let est = to_ctl_state(&state);
@@ -491,6 +504,40 @@ mod tests {
             .tick(&tick_at(t2), ControlInput::default(), &mut events)
             .unwrap();
         assert_eq!(out, None);
+    }
+
+    /// A state republished fresh (its publish stamp new) but computed from an AHRS solution
+    /// older than `run.sensor_reader.ahrs_timeout_ms` commands nothing: on its timer the
+    /// sensors node republishes the last estimate while the AHRS is fresh, and a lost AHRS
+    /// must not look younger than it is. One a little younger than the bound commands.
+    #[test]
+    fn a_fresh_state_of_an_old_ahrs_solution_commands_nothing() {
+        let cfg = config();
+        let bound_ns = (cfg.run.sensor_reader.ahrs_timeout_ms * 1e6) as u64;
+        assert!(bound_ns < STATE_STALE_NS, "{bound_ns}");
+        let mut node = ControlNode::new(&cfg, ControlIdentity::default()).unwrap();
+        let mut events = Vec::new();
+        let now = 10_000_000_000;
+        let state = |source_age_ns: u64| ControlInput {
+            state: Some(StateEstimate {
+                timestamp_ns: now - 1_000_000,
+                source_timestamp_ns: now - source_age_ns,
+                ..StateEstimate::default()
+            }),
+            feedback: None,
+            param: None,
+        };
+        let young = node
+            .tick(&tick_at(now), state(bound_ns - 1_000_000), &mut events)
+            .unwrap();
+        assert!(young.is_some());
+        let old = node
+            .tick(&tick_at(now), state(bound_ns + 1), &mut events)
+            .unwrap();
+        assert_eq!(old, None);
+        // Without provenance (0), the publish stamp alone judges: fresh.
+        let unknown = node.tick(&tick_at(now), state(now), &mut events).unwrap();
+        assert!(unknown.is_some());
     }
 
     /// A live `mission.path_speed_m_s` changes the reference's speed along the path from its
