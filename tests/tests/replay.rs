@@ -429,6 +429,45 @@ fn an_esc_gone_silent_replays_its_failsafe_at_the_recorded_tick() {
     assert_eq!(failsafes[0], failsafes[1], "{out}");
 }
 
+/// Journals of two runs gathered in one folder are not re-flown together: the closed loop
+/// refuses them, naming a journal that is not of the plant's run (its ticks span another
+/// time), where it would otherwise feed one run's nodes with another run's vehicle.
+#[test]
+fn journals_of_different_runs_are_not_re_flown_together() {
+    let _one = serial();
+    let (first, dir) = record("replay-mix-a", &["--journal"], false, "");
+    let (second, _) = record("replay-mix-b", &["--journal"], false, "");
+    let mixed = dir.join("mixed");
+    std::fs::create_dir_all(&mixed).unwrap();
+    // The plant of the first run, the other nodes of the second.
+    let plant = first
+        .iter()
+        .map(|(p, _)| p)
+        .find(|p| p.ends_with("plant-1.journal"))
+        .unwrap();
+    std::fs::copy(plant, mixed.join("plant-1.journal")).unwrap();
+    for (path, _) in second
+        .iter()
+        .filter(|(p, _)| !p.ends_with("plant-1.journal"))
+    {
+        std::fs::copy(path, mixed.join(path.file_name().unwrap())).unwrap();
+    }
+    let o = valhil(&["replay", mixed.to_str().unwrap(), "--closed-loop"], &dir);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("is not of the run of") && err.contains("plant-1.journal"),
+        "{err}"
+    );
+    // Each run's own folder re-flies: the refusal is the mix's.
+    let own = second[0].0.parent().unwrap().to_str().unwrap();
+    let out = replay(&["replay", own, "--closed-loop"], &dir, true);
+    assert!(
+        out.contains("reproduced: every output of every node"),
+        "{out}"
+    );
+}
+
 /// `valhil bench journal`, one short pair: both variants flown, the journaled run's four
 /// journals sized and replayed identically here, the other run's none (no timing is judged).
 #[test]
