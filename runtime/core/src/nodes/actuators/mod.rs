@@ -75,6 +75,9 @@ pub struct ActuatorsNode<B: CanBus, T: TicLink> {
     neutral_m: f64,
     mass_kg: f64,
     max_liftable_kg: f64,
+    /// The oldest AHRS solution a state may come from at arming
+    /// (`run.sensor_reader.ahrs_timeout_ms`, the bound the control node flies with).
+    attitude_limit_ns: u64,
     w_max_rad_s: f64,
     val: bool,
     start_ns: u64,
@@ -151,6 +154,7 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
             neutral_m,
             mass_kg: run_mass_kg(cfg),
             max_liftable_kg: max_liftable_mass_kg(&cfg.plant),
+            attitude_limit_ns: (cfg.run.sensor_reader.ahrs_timeout_ms * 1e6) as u64,
             w_max_rad_s: cfg.plant.omega_max_rad_s,
             val: cfg.run.airframe == Airframe::Val,
             start_ns: 0,
@@ -247,6 +251,11 @@ impl<B: CanBus, T: TicLink> Node for ActuatorsNode<B, T> {
                 esc_alive: esc_health.map(|h| h.is_alive()),
                 state_age_ns: self.last_state.map(|s| now.saturating_sub(s.timestamp_ns)),
                 state_limit_ns: STATE_STALE_NS,
+                attitude_age_ns: self
+                    .last_state
+                    .filter(|s| s.source_timestamp_ns != 0)
+                    .map(|s| now.saturating_sub(s.source_timestamp_ns)),
+                attitude_limit_ns: self.attitude_limit_ns,
                 tics: self
                     .val
                     .then(|| std::array::from_fn(|i| (tics.faulted[i], tics.operation_state[i]))),
@@ -925,6 +934,45 @@ mod tests {
             ..ActuatorsInput::default()
         });
         assert_eq!(fb.armed, 0);
+    }
+
+    /// A state published just now but computed from an AHRS solution older than
+    /// `run.sensor_reader.ahrs_timeout_ms` (50 ms) is no ground to arm: refused, naming the
+    /// solution's age; the same state of a fresh solution arms.
+    #[test]
+    fn an_arm_request_on_a_state_of_an_old_ahrs_solution_is_refused() {
+        let mut b = Bench::ready();
+        let now = b.now();
+        let state = StateEstimate {
+            source_timestamp_ns: now - 60_000_000,
+            ..b.state()
+        };
+        let fb = b.tick(ActuatorsInput {
+            operator: vec![request(OperatorCode::Arm, now)],
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(fb.armed, 0, "{:?}", b.events);
+        let refusal = b
+            .events
+            .iter()
+            .find(|e| e.1 == EventCode::ArmRefused)
+            .unwrap_or_else(|| panic!("a refusal: {:?}", b.events));
+        assert!(
+            refusal.2.contains("attitude stale") && refusal.2.contains("60 ms old, limit 50 ms"),
+            "{refusal:?}"
+        );
+        let now = b.now();
+        let state = StateEstimate {
+            source_timestamp_ns: now - 10_000_000,
+            ..b.state()
+        };
+        let fb = b.tick(ActuatorsInput {
+            operator: vec![request(OperatorCode::Arm, now)],
+            state: Some(state),
+            ..ActuatorsInput::default()
+        });
+        assert_eq!(fb.armed, 1, "{:?}", b.events);
     }
 
     /// A command the ESC driver's 400 Hz rate limit defers (a tick that came early) is not

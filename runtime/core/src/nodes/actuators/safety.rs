@@ -3,7 +3,8 @@
 //! - Actuators never send a non-zero rotor command unless armed.
 //! - Arming is explicit (`valhil arm`, or `auto_arm = true` with a simulated plant on a virtual
 //!   bus), and only when the [`pre_arm_check`] passes: every ESC reporting, a fresh state
-//!   estimate, every Tic board (VAL) ready and unfaulted, a total mass the rotors can lift.
+//!   estimate computed from a fresh AHRS solution, every Tic board (VAL) ready and unfaulted,
+//!   a total mass the rotors can lift.
 //! - Only a command stamped at or after the arming instant passes ([`Safety::passes`]): arming
 //!   never releases an older command, whatever its age.
 //! - Rotor speeds sent are clamped to `0..=w_max` ([`Safety::with_max_rotor_speed`]).
@@ -118,6 +119,15 @@ pub enum ArmRefusal {
         /// The limit (ms).
         limit_ms: f64,
     },
+    /// The newest state estimate is fresh, but the AHRS solution it was computed from
+    /// (its `source_timestamp_ns`) is older than `run.sensor_reader.ahrs_timeout_ms`: the
+    /// control node would command nothing on it, and the watchdog would fail safe at once.
+    AttitudeStale {
+        /// Age of that AHRS solution (ms).
+        age_ms: f64,
+        /// The limit (ms).
+        limit_ms: f64,
+    },
     /// A Tic board reports an error or stopped answering.
     TicFaulted {
         /// Arm 1..4.
@@ -148,6 +158,7 @@ impl ArmRefusal {
         match self {
             ArmRefusal::EscLost { motor } => 100 + u32::from(*motor),
             ArmRefusal::StateStale { .. } => 400,
+            ArmRefusal::AttitudeStale { .. } => 401,
             ArmRefusal::TicFaulted { arm } => 200 + u32::from(*arm),
             ArmRefusal::TicNotReady { arm, .. } => 210 + u32::from(*arm),
             ArmRefusal::TooHeavy { .. } => 500,
@@ -169,6 +180,10 @@ impl std::fmt::Display for ArmRefusal {
             ArmRefusal::StateStale { age_ms: None, .. } => {
                 write!(f, "state estimate stale (none received)")
             }
+            ArmRefusal::AttitudeStale { age_ms, limit_ms } => write!(
+                f,
+                "attitude stale (the state's AHRS solution is {age_ms:.0} ms old, limit {limit_ms:.0} ms)"
+            ),
             ArmRefusal::TicFaulted { arm } => write!(f, "Tic board of arm {arm} faulted"),
             ArmRefusal::TicNotReady {
                 arm,
@@ -198,6 +213,11 @@ pub struct PreArm {
     pub state_age_ns: Option<u64>,
     /// A state estimate older than this is stale (ns).
     pub state_limit_ns: u64,
+    /// Age of the AHRS solution the newest state estimate was computed from (ns); `None`
+    /// when no estimate has arrived or it carries no provenance (`source_timestamp_ns` 0).
+    pub attitude_age_ns: Option<u64>,
+    /// An AHRS solution older than this is stale (ns): `run.sensor_reader.ahrs_timeout_ms`.
+    pub attitude_limit_ns: u64,
     /// Per Tic board (VAL only; `None` for the standard airframe): faulted, and the last
     /// operation state it reported.
     pub tics: Option<[(bool, u8); 4]>,
@@ -212,16 +232,19 @@ pub struct PreArm {
 /// The Tic operation state "normal": energized, out of safe start, obeying commands.
 pub const TIC_OPERATION_NORMAL: u8 = 10;
 
-/// Checks, in this order, the ESCs, the state estimate, the Tic boards and the mass; the first
-/// failure is the refusal.
+/// Checks, in this order, the ESCs, the state estimate, the AHRS solution behind it, the Tic
+/// boards and the mass; the first failure is the refusal.
 ///
 /// ```
 /// use valhil_core::nodes::actuators::safety::{ArmRefusal, PreArm, pre_arm_check};
 /// let ok = PreArm {
 ///     esc_alive: [true; 4], state_age_ns: Some(5_000_000), state_limit_ns: 100_000_000,
+///     attitude_age_ns: Some(8_000_000), attitude_limit_ns: 50_000_000,
 ///     tics: Some([(false, 10); 4]), mass_kg: 3.37, max_liftable_kg: 3.374, w_max_rad_s: 500.0,
 /// };
 /// assert_eq!(pre_arm_check(&ok), Ok(()));
+/// let blind = PreArm { attitude_age_ns: Some(60_000_000), ..ok };
+/// assert!(matches!(pre_arm_check(&blind), Err(ArmRefusal::AttitudeStale { .. })));
 /// let heavy = PreArm { mass_kg: 4.0, ..ok };
 /// assert!(matches!(pre_arm_check(&heavy), Err(ArmRefusal::TooHeavy { .. })));
 /// ```
@@ -244,6 +267,14 @@ pub fn pre_arm_check(p: &PreArm) -> Result<(), ArmRefusal> {
             });
         }
         Some(_) => {}
+    }
+    if let Some(a) = p.attitude_age_ns
+        && a > p.attitude_limit_ns
+    {
+        return Err(ArmRefusal::AttitudeStale {
+            age_ms: a as f64 / 1e6,
+            limit_ms: p.attitude_limit_ns as f64 / 1e6,
+        });
     }
     if let Some(tics) = &p.tics {
         for (i, &(faulted, state)) in tics.iter().enumerate() {
@@ -566,6 +597,8 @@ mod tests {
             esc_alive: [true; 4],
             state_age_ns: Some(5 * MS),
             state_limit_ns: 100 * MS,
+            attitude_age_ns: Some(8 * MS),
+            attitude_limit_ns: 50 * MS,
             tics: Some([(false, TIC_OPERATION_NORMAL); 4]),
             mass_kg: 3.37,
             max_liftable_kg: 3.374,
@@ -595,6 +628,20 @@ mod tests {
                 .to_string()
                 .contains("150 ms")
         );
+        // A fresh estimate of an old AHRS solution; one without provenance is judged by its
+        // publish age alone.
+        let p = PreArm {
+            attitude_age_ns: Some(60 * MS),
+            ..ready()
+        };
+        let e = pre_arm_check(&p).unwrap_err();
+        assert_eq!(e.code(), 401);
+        assert!(e.to_string().contains("AHRS solution is 60 ms old"), "{e}");
+        let p = PreArm {
+            attitude_age_ns: None,
+            ..ready()
+        };
+        assert_eq!(pre_arm_check(&p), Ok(()));
         let mut t = [(false, TIC_OPERATION_NORMAL); 4];
         t[1].0 = true;
         let p = PreArm {
