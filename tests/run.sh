@@ -72,13 +72,24 @@ scen=$(mktemp -d /tmp/valhil-scenarios.XXXXXX)
 trap 'rm -f "$log"; rm -rf "$scen"' EXIT
 # One at a time: two runs side by side on 2 cores starved a loop past the 50 ms watchdog.
 if ! "$CARGO_TARGET_DIR/debug/valhil" test tests/scenarios --junit "$scen/scenarios.xml" --out "$scen/runs" \
-    2>"$scen/progress.log" | tee -a "$log"; then
+    2>"$scen/progress.log" | tee "$scen/verdicts.txt" | tee -a "$log"; then
     # Keep what a failed verdict needs to be understood: every scenario's run folder (config,
     # summary, logs) and the runs' stderr, here and, on CI where the folder is lost, in the log.
     kept=${VALHIL_CACHE:-$HOME/.cache/valhil}/failed-scenarios/$(date -u +%Y%m%dT%H%M%SZ)
     mkdir -p "$kept" && cp -r "$scen"/. "$kept"/
     echo "--- the scenario runs' stderr (last 200 lines of $kept/progress.log) ---" >&2
     tail -n 200 "$scen/progress.log" >&2
+    # Last, where a log cut in the middle still shows them: each verdict that turned the library
+    # red (FAIL, XPASS, ERROR), and that run's events from its summary.
+    echo "--- the verdicts that failed, and their runs' events ---" >&2
+    awk '/^[A-Z]/ { show = /^(FAIL|XPASS|ERROR) / } show' "$scen/verdicts.txt" >&2
+    for name in $(awk '/^(FAIL|XPASS|ERROR) / { print $2 }' "$scen/verdicts.txt"); do
+        echo "events of $name:" >&2
+        "$VALHIL_PYTHON" -c 'import json, sys
+for e in json.load(open(sys.argv[1])).get("events", []):
+    print("  %8.3f s  %-10s %-16s %s" % (e["t_s"], e["node"], e["code"], e["text"]))' \
+            "$scen/runs/$name/summary.json" >&2 || echo "  (no summary.json)" >&2
+    done
     echo "scenario library failed: its run folders and progress log are kept in $kept" >&2
     exit 1
 fi

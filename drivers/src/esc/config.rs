@@ -48,7 +48,13 @@ pub struct EscDriverConfig {
     /// Node ID that publishes each motor's `esc.Status`: four IDs (one node per ESC, default
     /// `[1, 2, 3, 4]`) or a single ID (a 4-in-1 board reporting all four).
     pub status_node_ids: Vec<u8>,
-    /// An ESC whose last status is older than this is lost (ms); default 100.
+    /// An ESC whose last status is older than this is lost (ms); default 170: eight and a
+    /// half status periods at 50 Hz, so a lost ESC is noticed 150 to 170 ms after its last
+    /// status, seven statuses lost in a row still leave 10 ms of margin, and at 5 % frame loss
+    /// (a three-frame `esc.Status` lost 14 % of the time) the eight in a row that trip it come
+    /// about once in 38 hours per ESC. The earlier 100 ms was exactly five periods: four
+    /// statuses lost in a row (about once a minute per ESC at 5 % loss) left a 100 ms gap that
+    /// the least scheduling delay turned into a failsafe.
     pub status_timeout_ms: f64,
     /// Rotor speed that maps to the raw setpoint 8191 (rad/s), for `command = "raw"`;
     /// default 500 (the plant's `omega_max_rad_s`).
@@ -63,7 +69,7 @@ impl Default for EscDriverConfig {
             command_rate_hz: 400.0,
             motor_esc_index: [0, 1, 2, 3],
             status_node_ids: vec![1, 2, 3, 4],
-            status_timeout_ms: 100.0,
+            status_timeout_ms: 170.0,
             raw_max_speed_rad_s: 500.0,
         }
     }
