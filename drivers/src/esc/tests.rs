@@ -128,7 +128,10 @@ fn conversions_round_and_saturate() {
 
 #[test]
 fn status_tracking_health_and_filtering() {
-    let (mut d, mut peer) = setup(EscDriverConfig::default());
+    let config = EscDriverConfig::default();
+    // The default status timeout, whatever it is: fresh at it, lost 1 ns after.
+    let timeout = (config.status_timeout_ms * 1e6) as u64;
+    let (mut d, mut peer) = setup(config);
     assert_eq!(d.esc_health(0), [EscHealth::NoStatus; 4]);
     // ESC index 2 from node 3: motor M3.
     for f in &status_frames(3, 2, 1234, 0) {
@@ -151,14 +154,14 @@ fn status_tracking_health_and_filtering() {
         (1234, 3, 2, 10 * MS)
     );
     assert_eq!(t.voltage_v, 15.5);
-    let h = d.esc_health(10 * MS + 100 * MS);
+    let h = d.esc_health(10 * MS + timeout);
     assert_eq!(h[2], EscHealth::Ok);
     assert_eq!(h[0], EscHealth::NoStatus);
     assert!(!d.all_alive(10 * MS));
     assert_eq!(
-        d.esc_health(10 * MS + 100 * MS + 1)[2],
+        d.esc_health(10 * MS + timeout + 1)[2],
         EscHealth::Lost {
-            age_ns: 100 * MS + 1
+            age_ns: timeout + 1
         }
     );
     // A NodeStatus with a warning degrades a fresh ESC.
