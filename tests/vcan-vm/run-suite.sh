@@ -363,6 +363,12 @@ ok = (d["bus"] == "vcan0" and d["reached_altitude"] and not d["crashed"]
       and d["failsafes"] == 0 and d["can_frames"] > 0)
 if not ok:
     print("the run must reach altitude over vcan0 without crash or failsafe", file=sys.stderr)
+# This step flies the timers (the config's default; scenario-vcan0 flies triggered).
+timers = all(d["loops"][n].get("schedule") == "timer" for n in ("sensors", "control", "actuators"))
+if not timers:
+    print("the run over vcan0 did not fly the timer schedule:",
+          {n: l.get("schedule") for n, l in d["loops"].items()}, file=sys.stderr)
+ok = ok and timers
 sys.exit(0 if ok else 1)
 PY
     replay_candump "$dir" "$out" || return 1
@@ -493,6 +499,17 @@ TOML
         note "the scenario's run was not on vcan0"
         return 1
     fi
+    # The scenario flies deploy/sim.toml's triggered schedule (valhil-run-vcan0 the timers), so
+    # this is the step where sensors wait on real SocketCAN frames: check that it did.
+    python3 - "$dir"/runs/*/summary.json <<'PY' || return 1
+import json, sys
+loops = json.load(open(sys.argv[1]))["loops"]
+got = {n: loops[n].get("schedule") for n in ("sensors", "control", "actuators")}
+print("schedules on vcan0:", got)
+if set(got.values()) != {"triggered"}:
+    print("the scenario on vcan0 did not fly the triggered schedule", file=sys.stderr)
+    sys.exit(1)
+PY
 }
 
 register_steps() {

@@ -213,7 +213,10 @@ pub fn command_timeout_zeroes<B: CanBus>(mut open: impl FnMut() -> B) {
 /// The driver marks an ESC lost once its status is older than the timeout, and alive again
 /// when status returns.
 pub fn lost_after_timeout<B: CanBus>(mut open: impl FnMut() -> B) {
-    let mut driver = EscDriver::new(open(), EscDriverConfig::default()).expect("driver");
+    let config = EscDriverConfig::default();
+    // The default status timeout, whatever it is: fresh at it, lost 1 ns after.
+    let timeout = (config.status_timeout_ms * 1e6) as u64;
+    let mut driver = EscDriver::new(open(), config).expect("driver");
     let mut plant = open();
     let mut escs = EmulatedEscs::new(EmulatedEscConfig::default()).expect("escs");
     assert_eq!(driver.esc_health(T0), [EscHealth::NoStatus; 4]);
@@ -221,15 +224,15 @@ pub fn lost_after_timeout<B: CanBus>(mut open: impl FnMut() -> B) {
     driver_until(&mut driver, T0, "status", |d| {
         (0..4).all(|m| d.esc_status(m).is_some())
     });
-    assert_eq!(driver.esc_health(T0 + 100 * MS), [EscHealth::Ok; 4]);
-    assert!(driver.all_alive(T0 + 100 * MS));
+    assert_eq!(driver.esc_health(T0 + timeout), [EscHealth::Ok; 4]);
+    assert!(driver.all_alive(T0 + timeout));
     assert_eq!(
-        driver.esc_health(T0 + 100 * MS + 1),
+        driver.esc_health(T0 + timeout + 1),
         [EscHealth::Lost {
-            age_ns: 100 * MS + 1
+            age_ns: timeout + 1
         }; 4]
     );
-    assert!(!driver.all_alive(T0 + 100 * MS + 1));
+    assert!(!driver.all_alive(T0 + timeout + 1));
     // The ESCs speak again.
     let t = T0 + 300 * MS;
     assert_eq!(escs.poll(&mut plant, t).expect("poll").status_sent, 4);
@@ -237,10 +240,10 @@ pub fn lost_after_timeout<B: CanBus>(mut open: impl FnMut() -> B) {
         (0..4).all(|m| d.esc_status(m).is_some_and(|s| s.received_ns == t))
     });
     assert_eq!(driver.esc_health(t), [EscHealth::Ok; 4]);
-    let h = driver.esc_health(t + 150 * MS);
+    let h = driver.esc_health(t + timeout + 50 * MS);
     assert!(
         h.iter()
-            .all(|h| matches!(h, EscHealth::Lost { age_ns } if *age_ns == 150 * MS))
+            .all(|h| matches!(h, EscHealth::Lost { age_ns } if *age_ns == timeout + 50 * MS))
     );
 }
 
