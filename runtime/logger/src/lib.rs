@@ -21,7 +21,7 @@
 //! | `vehicle/truth/…` | `truth` | the simulated plant's state and inputs |
 //! | `health/<node>/…` | `health/<node>` | `rate_hz`, `jitter_p99_us`, `exec_p99_us`, … |
 //! | `run/status/…` | `status` | the supervisor's view: `bus_load_pct`, `node/<node>/state`, `restarts`, … |
-//! | `events` | `events`, `operator` | `TextLog` with the event's level |
+//! | `events` | `events`, `operator`, `faults` | `TextLog` with the event's level; an operator's request as `[operator] arm`, a live fault the supervisor forwarded to the plant (`valhil inject`) as `[faults] start <its TOML>` or `[faults] clear` |
 //! | `params/<key>` | config, `params` | each live parameter (`valhil param`), the key's dots as `/` (`params/control/val/roll/kp`): its value at the start, then every accepted change at its stamp |
 //! | `world/vehicle` | `truth` | `Transform3D`: position and ZYX Euler attitude |
 //! | `world/vehicle/arms` | `truth` | `LineStrips3D`: the four arms at their current lengths |
@@ -52,8 +52,9 @@ use rerun::log::{ChunkBatcherConfig, LogMsg};
 use rerun::sink::{FileSink, GrpcSink, GrpcSinkConnectionState, LogSink, SinkFlushError};
 use rerun::{RecordingStream, RecordingStreamBuilder, TimeColumn};
 use valhil_core::ipc::samples::{
-    ActuatorCommand, ActuatorFeedback, Event, EventLevel, LoopHealth, OperatorCode,
-    OperatorCommand, ParamChange, PlantTruth, RunStatus, Sample, SetpointSample, StateEstimate,
+    ActuatorCommand, ActuatorFeedback, Event, EventLevel, FaultAction, FaultCommand, LoopHealth,
+    OperatorCode, OperatorCommand, ParamChange, PlantTruth, RunStatus, Sample, SetpointSample,
+    StateEstimate,
 };
 use valhil_core::ipc::services::{SampleSubscriber, ServiceError, ServiceSet, Stream};
 
@@ -351,8 +352,10 @@ pub struct Logger {
     events: SampleSubscriber<Event>,
     operator: SampleSubscriber<OperatorCommand>,
     params: SampleSubscriber<ParamChange>,
+    faults: SampleSubscriber<FaultCommand>,
     pending_events: Vec<Event>,
     pending_operator: Vec<OperatorCommand>,
+    pending_faults: Vec<FaultCommand>,
     pending_params: Vec<ParamChange>,
     /// The start values, until they are logged (at the first send with a time origin).
     initial_params: Vec<(String, f64)>,
@@ -389,9 +392,10 @@ impl Logger {
             services.subscriber::<Event>(Stream::Events)?,
             services.subscriber::<OperatorCommand>(Stream::Operator)?,
             services.subscriber::<ParamChange>(Stream::Params)?,
+            services.subscriber::<FaultCommand>(Stream::Faults)?,
         );
         let (rec, segments) = open_recording(opts)?;
-        let (state, setpoint, command, feedback, truth, status, events, operator, params) =
+        let (state, setpoint, command, feedback, truth, status, events, operator, params, faults) =
             logger_streams;
         let logger = Self {
             rec,
@@ -410,8 +414,10 @@ impl Logger {
             events,
             operator,
             params,
+            faults,
             pending_events: Vec::new(),
             pending_operator: Vec::new(),
+            pending_faults: Vec::new(),
             pending_params: Vec::new(),
             initial_params: opts.params.clone(),
             trajectory: Trajectory::new(TRAJECTORY_STEP_NS),
@@ -486,6 +492,8 @@ impl Logger {
         n += self.operator.drain(|o| op.push(*o))?;
         let pp = &mut self.pending_params;
         n += self.params.drain(|p| pp.push(*p))?;
+        let pf = &mut self.pending_faults;
+        n += self.faults.drain(|f| pf.push(*f))?;
         Ok(n)
     }
 
@@ -500,6 +508,7 @@ impl Logger {
             self.pending_events.first().map(|e| e.timestamp_ns),
             self.pending_operator.first().map(|o| o.timestamp_ns),
             self.pending_params.first().map(|p| p.timestamp_ns),
+            self.pending_faults.first().map(|f| f.timestamp_ns),
         ]
         .into_iter()
         .chain(self.health.iter().map(ScalarStream::first_ns))
@@ -643,6 +652,21 @@ impl Logger {
             )
             .map_err(LoggerError::rec)?;
         }
+        for f in self.pending_faults.drain(..) {
+            rec.set_duration_secs("time", since(f.timestamp_ns, t0) as f64 / 1e9);
+            rec.set_time_sequence("sequence", seq_i64(f.sequence));
+            let what = match FaultAction::from_code(f.action) {
+                Some(FaultAction::Start) => format!("start {}", f.text().replace('\n', "; ")),
+                Some(FaultAction::Clear) => "clear".to_string(),
+                None => format!("action {}", f.action),
+            };
+            rec.log(
+                "events",
+                &rerun::TextLog::new(format!("[faults] {what}"))
+                    .with_level(rerun::TextLogLevel::WARN),
+            )
+            .map_err(LoggerError::rec)?;
+        }
         Ok(())
     }
 
@@ -673,6 +697,7 @@ impl Logger {
             (Stream::Events.name(), self.events.stats()),
             (Stream::Operator.name(), self.operator.stats()),
             (Stream::Params.name(), self.params.stats()),
+            (Stream::Faults.name(), self.faults.stats()),
         ] {
             v.push(StreamCount {
                 stream: name,

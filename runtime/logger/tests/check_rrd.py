@@ -4,9 +4,10 @@
 - "static": the entities with static data;
 - "queried": for each entity named on the command line, the rows it holds on the index
   timeline, read through rerun-sdk's dataframe reader (DataFusion: rerun-sdk[datafusion]);
-- "range": for those entities, the smallest and largest scalar, and the last one (null for a NaN).
+- "range": for those entities, the smallest and largest scalar, and the last one (null for a NaN);
+- "texts": for each entity named with --texts, its TextLog texts in index order.
 
-    python check_rrd.py [--index TIMELINE] RUN.rrd vehicle/truth/position_m/z ...
+    python check_rrd.py [--index TIMELINE] [--texts ENTITY] RUN.rrd vehicle/truth/position_m/z ...
 
 The index timeline is `time` (valhil run recordings) unless --index names another
 (`sim_time` for experiment recordings).
@@ -22,8 +23,13 @@ from rerun.experimental import RrdReader
 def main() -> None:
     args = sys.argv[1:]
     index = "time"
-    if args[:1] == ["--index"]:
-        index, args = args[1], args[2:]
+    text_entities: list[str] = []
+    while args[:1] in (["--index"], ["--texts"]):
+        if args[0] == "--index":
+            index = args[1]
+        else:
+            text_entities.append(args[1])
+        args = args[2:]
     path, wanted = args[0], args[1:]
 
     rows: dict[str, int] = {}
@@ -38,10 +44,19 @@ def main() -> None:
 
     queried: dict[str, int] = {}
     ranges: dict[str, list[float]] = {}
-    if wanted:
+    texts: dict[str, list[str]] = {}
+    if wanted or text_entities:
         from rerun.experimental import ChunkStore
 
         store = ChunkStore.from_chunks(chunks)
+        for entity in text_entities:
+            table = store.reader(index=index, contents=["/" + entity]).to_arrow_table()
+            column = f"/{entity}:TextLog:text"
+            texts[entity] = (
+                [t for t in pc.list_flatten(table.column(column).drop_null()).to_pylist()]
+                if column in table.column_names
+                else []
+            )
         for entity in wanted:
             table = store.reader(index=index, contents=["/" + entity]).to_arrow_table()
             column = f"/{entity}:Scalars:scalars"
@@ -60,7 +75,8 @@ def main() -> None:
     # not JSON: it is printed as null.
     for entity, r in ranges.items():
         ranges[entity] = [None if v is None or v != v else v for v in r]
-    print(json.dumps({"rows": rows, "static": static, "queried": queried, "range": ranges}))
+    print(json.dumps({"rows": rows, "static": static, "queried": queried, "range": ranges,
+                      "texts": texts}))
 
 
 if __name__ == "__main__":

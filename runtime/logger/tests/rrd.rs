@@ -12,7 +12,8 @@ use std::time::Duration;
 
 use serde_json::Value;
 use valhil_core::ipc::samples::{
-    Event, EventCode, EventLevel, NodeId, ParamChange, PlantTruth, Sample, StateEstimate,
+    Event, EventCode, EventLevel, FaultCommand, NodeId, ParamChange, PlantTruth, Sample,
+    StateEstimate,
 };
 use valhil_core::ipc::services::{ServiceSet, Stream};
 use valhil_tests::run::{lines_of, scratch, serial, valhil};
@@ -107,6 +108,34 @@ fn dataframe_on(cli: &Path, rrd: &Path, index: &str, entities: &[&str]) -> Value
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).expect("check_rrd.py prints JSON")
+}
+
+/// The `TextLog` texts of `entity`, in time order (check_rrd.py's `--texts`).
+fn texts_of(cli: &Path, rrd: &Path, entity: &str) -> Vec<String> {
+    let script = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .join("tests/check_rrd.py");
+    let out = Command::new(rerun_python(cli))
+        .arg(script)
+        .args(["--texts", entity])
+        .arg(rrd)
+        .output()
+        .expect("running check_rrd.py");
+    assert!(
+        out.status.success(),
+        "check_rrd.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let doc: Value = serde_json::from_slice(&out.stdout).expect("check_rrd.py prints JSON");
+    doc["texts"][entity]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|t| t.as_str().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 /// The run's services as the test publishes them.
@@ -218,6 +247,18 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     params
         .publish_stamped(ParamChange::new("control.val.roll.kp", 9.0).expect("a key"))
         .expect("param");
+    // A live fault and a clear, as the supervisor forwards `valhil inject` to the plant.
+    let mut faults = services
+        .publisher::<FaultCommand>(Stream::Faults)
+        .expect("faults publisher");
+    faults
+        .publish_stamped(FaultCommand::start(
+            "kind = \"esc_silent\"\ntarget = \"esc2\"\nat_s = 1.5",
+        ))
+        .expect("fault");
+    faults
+        .publish_stamped(FaultCommand::clear())
+        .expect("fault clear");
     // 400 samples fit in the logger's 512-sample buffers: none may be lost, however late it
     // drains.
     for i in 0..400 {
@@ -245,6 +286,7 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
     assert_eq!(stream_count(&report, "truth"), (400, 0), "{report}");
     assert_eq!(stream_count(&report, "events"), (1, 0), "{report}");
     assert_eq!(stream_count(&report, "params"), (1, 0), "{report}");
+    assert_eq!(stream_count(&report, "faults"), (2, 0), "{report}");
     assert_eq!(report["lost"], 100, "{report}");
 
     rerun(&cli, &["rrd", "verify"], &rrd);
@@ -280,7 +322,16 @@ fn logs_every_sample_counts_gaps_and_drains_on_sigterm() {
         .unwrap_or(0);
     assert!((2..400).contains(&constant), "{doc}");
     assert_eq!(doc["rows"]["world/vehicle"], 400, "{doc}");
-    assert_eq!(doc["rows"]["events"], 1, "{doc}");
+    // The event, and the fault and its clear.
+    assert_eq!(doc["rows"]["events"], 3, "{doc}");
+    let texts = texts_of(&cli, &rrd, "events");
+    assert!(
+        texts
+            .iter()
+            .any(|t| t == "[faults] start kind = \"esc_silent\"; target = \"esc2\"; at_s = 1.5")
+            && texts.iter().any(|t| t == "[faults] clear"),
+        "the live faults' texts in the recording: {texts:?}"
+    );
     assert!(
         doc["rows"]["world/vehicle/arms"].as_u64() >= Some(1),
         "{doc}"
