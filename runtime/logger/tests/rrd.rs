@@ -89,6 +89,24 @@ fn dataframe(cli: &Path, rrd: &Path, entities: &[&str]) -> Value {
 }
 
 fn dataframe_on(cli: &Path, rrd: &Path, index: &str, entities: &[&str]) -> Value {
+    check_rrd(cli, rrd, &["--index", index], entities)
+}
+
+/// The `TextLog` texts of `entity`, in time order (check_rrd.py's `--texts`).
+fn texts_of(cli: &Path, rrd: &Path, entity: &str) -> Vec<String> {
+    let doc = check_rrd(cli, rrd, &["--texts", entity], &[]);
+    doc["texts"][entity]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|t| t.as_str().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Runs `check_rrd.py OPTIONS RRD ENTITIES` and returns its JSON document.
+fn check_rrd(cli: &Path, rrd: &Path, options: &[&str], entities: &[&str]) -> Value {
     // The directory cargo runs the test for (a binary reused from a shared target dir that
     // another clone built must read this clone's script), else the one it was built in.
     let script = std::env::var_os("CARGO_MANIFEST_DIR")
@@ -97,7 +115,7 @@ fn dataframe_on(cli: &Path, rrd: &Path, index: &str, entities: &[&str]) -> Value
         .join("tests/check_rrd.py");
     let out = Command::new(rerun_python(cli))
         .arg(script)
-        .args(["--index", index])
+        .args(options)
         .arg(rrd)
         .args(entities)
         .output()
@@ -108,34 +126,6 @@ fn dataframe_on(cli: &Path, rrd: &Path, index: &str, entities: &[&str]) -> Value
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).expect("check_rrd.py prints JSON")
-}
-
-/// The `TextLog` texts of `entity`, in time order (check_rrd.py's `--texts`).
-fn texts_of(cli: &Path, rrd: &Path, entity: &str) -> Vec<String> {
-    let script = std::env::var_os("CARGO_MANIFEST_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
-        .join("tests/check_rrd.py");
-    let out = Command::new(rerun_python(cli))
-        .arg(script)
-        .args(["--texts", entity])
-        .arg(rrd)
-        .output()
-        .expect("running check_rrd.py");
-    assert!(
-        out.status.success(),
-        "check_rrd.py failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let doc: Value = serde_json::from_slice(&out.stdout).expect("check_rrd.py prints JSON");
-    doc["texts"][entity]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|t| t.as_str().map(String::from))
-                .collect()
-        })
-        .unwrap_or_default()
 }
 
 /// The run's services as the test publishes them.

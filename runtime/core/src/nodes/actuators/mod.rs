@@ -942,16 +942,20 @@ mod tests {
     #[test]
     fn an_arm_request_on_a_state_of_an_old_ahrs_solution_is_refused() {
         let mut b = Bench::ready();
-        let now = b.now();
-        let state = StateEstimate {
-            source_timestamp_ns: now - 60_000_000,
-            ..b.state()
+        // An arm request with a state published now of an AHRS solution `age_ns` old.
+        let arm_with_solution_age = |b: &mut Bench, age_ns: u64| {
+            let now = b.now();
+            let state = StateEstimate {
+                source_timestamp_ns: now - age_ns,
+                ..b.state()
+            };
+            b.tick(ActuatorsInput {
+                operator: vec![request(OperatorCode::Arm, now)],
+                state: Some(state),
+                ..ActuatorsInput::default()
+            })
         };
-        let fb = b.tick(ActuatorsInput {
-            operator: vec![request(OperatorCode::Arm, now)],
-            state: Some(state),
-            ..ActuatorsInput::default()
-        });
+        let fb = arm_with_solution_age(&mut b, 60_000_000);
         assert_eq!(fb.armed, 0, "{:?}", b.events);
         let refusal = b
             .events
@@ -962,16 +966,7 @@ mod tests {
             refusal.2.contains("attitude stale") && refusal.2.contains("60 ms old, limit 50 ms"),
             "{refusal:?}"
         );
-        let now = b.now();
-        let state = StateEstimate {
-            source_timestamp_ns: now - 10_000_000,
-            ..b.state()
-        };
-        let fb = b.tick(ActuatorsInput {
-            operator: vec![request(OperatorCode::Arm, now)],
-            state: Some(state),
-            ..ActuatorsInput::default()
-        });
+        let fb = arm_with_solution_age(&mut b, 10_000_000);
         assert_eq!(fb.armed, 1, "{:?}", b.events);
     }
 
