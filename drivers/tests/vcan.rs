@@ -176,6 +176,47 @@ fn vcan_standard_and_remote_frames_are_filtered() {
     assert_eq!(bus.stats().error_frames, 0);
 }
 
+/// Acceptance filters are the kernel's: a socket opened with the sensors' filters (through
+/// `open_bus`, as the sensors node opens it) reads only the frames that pass, of data
+/// frames of every other type, a remote frame and a standard frame with a matching id, all
+/// sent first. `rx_frames` counts every data frame read from the socket (the backend filters
+/// nothing itself), so 2 shows the kernel dropped the rest; an error frame still arrives.
+#[test]
+fn vcan_acceptance_filters_are_the_kernels() {
+    use valhil_drivers::dronecan::{CanId, NodeId, Priority};
+    use valhil_drivers::sensors::SensorReader;
+    let _one = exclusive();
+    let opts = BusOptions::new().filters(SensorReader::bus_filters());
+    let mut bus = open_bus(IFACE, &opts).expect("open_bus(vcan0) with filters");
+    let raw = raw_socket();
+    let id = |t| CanId::message(Priority::new(16).unwrap(), t, NodeId::new(20).unwrap()).to_raw();
+    let send = |frame: &valhil_drivers::can::CanFrame| {
+        let ext = socketcan::ExtendedId::new(frame.id()).expect("extended id");
+        raw.write_frame(&CanDataFrame::new(ext, frame.data()).expect("data frame"))
+            .expect("sending a data frame on vcan0");
+    };
+    for t in [341, 1030, 1031, 1034] {
+        send(&common::frame(id(t), &[1, 2, 3]));
+    }
+    let ahrs = socketcan::ExtendedId::new(id(1000)).expect("extended id");
+    raw.write_frame(&CanRemoteFrame::new_remote(ahrs, 0).expect("remote frame"))
+        .expect("sending a remote frame");
+    raw.write_frame(&CanDataFrame::new(StandardId::new(0x3E8).unwrap(), &[1]).unwrap())
+        .expect("sending a standard frame");
+    raw.write_frame(&CanErrorFrame::new_error(0x004, &[0, 0x04]).expect("error frame"))
+        .expect("sending an error frame on vcan0");
+    let wanted = [common::frame(id(1000), &[7]), common::frame(id(1063), &[8])];
+    for f in &wanted {
+        send(f);
+    }
+    for f in &wanted {
+        assert_eq!(bus.recv_timeout(common::ARRIVES).unwrap(), Some(*f));
+    }
+    assert_eq!(bus.try_recv().unwrap(), None);
+    let stats = bus.stats();
+    assert_eq!((stats.rx_frames, stats.error_frames), (2, 1), "{stats:?}");
+}
+
 #[test]
 fn vcan_missing_interface_is_no_such_device() {
     let _one = exclusive();

@@ -276,7 +276,29 @@ fn a_run_with_journal_replays_to_zero_differences() {
 fn the_run_journal_key_journals_every_node_on_the_triggered_schedule() {
     let _one = serial();
     let (journals, dir) = record("replay-key", &[], true, "schedule = \"triggered\"\n");
+    sensors_received_only_sensor_frames(&journals[3].0);
     replays_identically(&journals, &dir);
+}
+
+/// The sensors node's bus participant is opened with the reader's acceptance filters: every
+/// frame its journal's tape holds (all it received) is an `ahrs.Solution` or a `gnss.Fix2`,
+/// both are there, and none of the ESC traffic that shares the bus (the ESC commands,
+/// `esc.Status`, the ESCs' `NodeStatus`) reached it.
+fn sensors_received_only_sensor_frames(path: &Path) {
+    use valhil_core::journal::SensorsJournal;
+    use valhil_drivers::dronecan::{AhrsSolution, Fix2, Message};
+    let j = SensorsJournal::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut by_type = std::collections::BTreeMap::<u32, u64>::new();
+    for r in &j.records {
+        for f in r.tape.wait_rx.iter().chain(&r.tape.rx) {
+            *by_type.entry((f.frame.id() >> 8) & 0xFFFF).or_default() += 1;
+        }
+    }
+    let types: Vec<u32> = by_type.keys().copied().collect();
+    let sensors = [AhrsSolution::DATA_TYPE_ID, Fix2::DATA_TYPE_ID].map(u32::from);
+    assert_eq!(types, sensors, "frames by data type: {by_type:?}");
+    // 3 s of the AHRS at 200 Hz, each solution several frames.
+    assert!(by_type[&sensors[0]] > 600, "{by_type:?}");
 }
 
 /// A control node killed mid-run (`node_kill` at 1.5 s) and restarted by the supervisor

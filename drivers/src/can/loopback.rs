@@ -24,7 +24,9 @@ use std::time::Duration;
 
 use crossbeam::channel::{self, Receiver, Select, Sender, TryRecvError, TrySendError};
 
-use super::{BusStats, CanBus, CanError, CanFrame, TimestampedFrame, monotonic_ns};
+use super::{
+    AcceptanceFilter, BusStats, CanBus, CanError, CanFrame, TimestampedFrame, monotonic_ns, passes,
+};
 
 /// Hubs opened by name (`loopback:<name>` specs), so that separate `open_bus` calls meet.
 static NAMED_HUBS: LazyLock<Mutex<HashMap<String, Weak<Hub>>>> =
@@ -39,6 +41,7 @@ struct Port {
     id: u64,
     tx: Sender<TimestampedFrame>,
     overruns: Arc<AtomicU64>,
+    filters: Vec<AcceptanceFilter>,
 }
 
 struct Hub {
@@ -92,6 +95,26 @@ impl LoopbackBus {
 
     /// Attaches a new participant to the hub.
     pub fn participant(&self) -> LoopbackParticipant {
+        self.participant_filtered(&[])
+    }
+
+    /// Attaches a new participant that receives only the frames passing one of `filters`
+    /// (all frames with none): the hub drops the others before queueing them, as a CAN
+    /// controller's acceptance filter does, so they never wake the participant.
+    ///
+    /// ```
+    /// use valhil_drivers::can::{AcceptanceFilter, CanBus, CanFrame, loopback::LoopbackBus};
+    ///
+    /// let hub = LoopbackBus::new("filtered", 8);
+    /// let mut tx = hub.participant();
+    /// let mut rx = hub.participant_filtered(&[AcceptanceFilter::new(0x100, 0x1FFF_FF00)]);
+    /// for id in [0x1AB, 0x200] {
+    ///     tx.send(&CanFrame::new(id, &[]).unwrap()).unwrap();
+    /// }
+    /// assert_eq!(rx.try_recv().unwrap().unwrap().id(), 0x1AB);
+    /// assert_eq!(rx.try_recv().unwrap(), None);
+    /// ```
+    pub fn participant_filtered(&self, filters: &[AcceptanceFilter]) -> LoopbackParticipant {
         let (tx, rx) = channel::bounded(self.hub.capacity);
         let id = self.hub.next_id.fetch_add(1, Ordering::Relaxed);
         let overruns = Arc::new(AtomicU64::new(0));
@@ -99,6 +122,7 @@ impl LoopbackBus {
             id,
             tx,
             overruns: Arc::clone(&overruns),
+            filters: filters.to_vec(),
         });
         LoopbackParticipant {
             hub: Arc::clone(&self.hub),
@@ -163,7 +187,10 @@ impl CanBus for LoopbackParticipant {
             frame: *frame,
             timestamp_ns: monotonic_ns(),
         };
-        for port in lock(&self.hub.ports).iter().filter(|p| p.id != self.id) {
+        for port in lock(&self.hub.ports)
+            .iter()
+            .filter(|p| p.id != self.id && passes(&p.filters, frame.id()))
+        {
             match port.tx.try_send(stamped) {
                 Ok(()) | Err(TrySendError::Disconnected(_)) => {}
                 Err(TrySendError::Full(_)) => {

@@ -130,6 +130,63 @@ impl CanFrame {
     }
 }
 
+/// An acceptance filter, as a CAN controller or SocketCAN's `CAN_RAW_FILTER` applies it: a
+/// frame passes when the bits of its identifier that `mask` selects equal those of `id`.
+/// A participant opened with filters ([`BusOptions::filters`]) receives only the frames that
+/// pass at least one of them; with none it receives every frame.
+///
+/// Where a frame is dropped depends on the backend, and that is the point of filtering: the
+/// kernel drops it for a `socketcan` socket and the loopback hub before it queues it, so a
+/// participant blocked in a receive is not woken for it; the `shm` bus drops it when the
+/// participant drains its subscriber (every frame still wakes every participant there: the
+/// bus has one wake-up event for all frames) and counts it in [`BusStats::filtered`].
+///
+/// ```
+/// use valhil_drivers::can::{AcceptanceFilter, passes};
+/// let f = AcceptanceFilter::new(0x0003_E800, 0x00FF_FF80); // DroneCAN message type 1000
+/// assert!(f.matches(0x1003_E87A)); // priority 16, message 1000, node 122
+/// assert!(!f.matches(0x1004_277A)); // message 1063
+/// assert!(!f.matches(0x1003_E8FA)); // the service bit set
+/// assert!(passes(&[], 0x1004_277A)); // no filter: everything passes
+/// assert!(passes(&[f, AcceptanceFilter::new(0x0004_2700, 0x00FF_FF80)], 0x1004_277A));
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct AcceptanceFilter {
+    id: u32,
+    mask: u32,
+}
+
+impl AcceptanceFilter {
+    /// A filter passing the identifiers whose `mask` bits equal `id`'s (both cut to 29 bits).
+    pub fn new(id: u32, mask: u32) -> Self {
+        let mask = mask & EXTENDED_ID_MAX;
+        Self {
+            id: id & mask,
+            mask,
+        }
+    }
+
+    /// The identifier bits to match (only those under [`Self::mask`]).
+    pub fn id(&self) -> u32 {
+        self.id
+    }
+
+    /// The identifier bits compared.
+    pub fn mask(&self) -> u32 {
+        self.mask
+    }
+
+    /// True when a frame with identifier `id` passes this filter.
+    pub fn matches(&self, id: u32) -> bool {
+        id & self.mask == self.id
+    }
+}
+
+/// True when a frame with identifier `id` passes `filters`: any one of them, or none given.
+pub fn passes(filters: &[AcceptanceFilter], id: u32) -> bool {
+    filters.is_empty() || filters.iter().any(|f| f.matches(id))
+}
+
 /// Errors a transport reports. Each names the interface and what failed.
 #[derive(Debug, thiserror::Error)]
 pub enum CanError {
@@ -181,6 +238,10 @@ pub struct BusStats {
     pub errors: u64,
     /// Frames lost because a receive buffer overflowed.
     pub overruns: u64,
+    /// Frames the participant's acceptance filters dropped, where the backend sees them (the
+    /// `shm` bus; the kernel drops them for `socketcan` and the loopback hub before they
+    /// reach the participant, so 0 there): see [`AcceptanceFilter`].
+    pub filtered: u64,
 }
 
 /// A received frame with the time it was stamped, in `CLOCK_MONOTONIC` nanoseconds.

@@ -15,6 +15,10 @@
 //!   so a participant that only sends never clogs its queue with its own frames.
 //! - [`CanBus::recv_timeout`] blocks in the iceoryx2 listener (a Unix datagram socket, no
 //!   polling) until a notification arrives or the timeout expires.
+//! - Acceptance filters ([`BusOptions::filters`]) are applied when the participant drains its
+//!   subscriber: a frame that passes none is counted in [`BusStats::filtered`] and never
+//!   queued. It still woke the participant: the bus has one wake-up event for every frame,
+//!   unlike SocketCAN, where the kernel drops the frame before it wakes the reader.
 //!
 //! # Sizing and overruns
 //!
@@ -84,8 +88,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 use super::{
-    BusOptions, BusStats, CanBus, CanError, CanFrame, EXTENDED_ID_MAX, TimestampedFrame,
-    monotonic_ns,
+    AcceptanceFilter, BusOptions, BusStats, CanBus, CanError, CanFrame, EXTENDED_ID_MAX,
+    TimestampedFrame, monotonic_ns, passes,
 };
 use crate::sequence::SequenceTable;
 
@@ -151,6 +155,7 @@ pub struct ShmBus {
     capacity: usize,
     stats: BusStats,
     last_send_ns: Option<u64>,
+    filters: Vec<AcceptanceFilter>,
 }
 
 impl std::fmt::Debug for ShmBus {
@@ -259,6 +264,7 @@ impl ShmBus {
             capacity,
             stats: BusStats::default(),
             last_send_ns: None,
+            filters: opts.get_filters().to_vec(),
         })
     }
 
@@ -296,8 +302,14 @@ impl ShmBus {
             self.stats.error_frames += 1;
             return;
         }
+        // Sequence numbers count every frame of a sender, so a filtered frame is observed too:
+        // skipping it would look like a loss.
         let gap = self.last_sequence.observe(s.sender_id, s.sequence);
         self.stats.overruns = self.stats.overruns.saturating_add(gap);
+        if !passes(&self.filters, s.frame.id) {
+            self.stats.filtered += 1;
+            return;
+        }
         if self.queue.len() >= self.capacity {
             self.stats.overruns += 1;
             return;
@@ -434,6 +446,35 @@ mod tests {
             a.service(),
             format!("valhil-unit-{}-ids/can/ids", std::process::id())
         );
+    }
+
+    /// A filtered participant queues only the frames that pass, counts the others, and does
+    /// not take the filtered frames' sequence numbers for losses; an unfiltered one on the
+    /// same bus gets everything.
+    #[test]
+    fn acceptance_filters_drop_and_count_without_false_overruns() {
+        let o = opts("filters");
+        let mut tx = ShmBus::open("filters", &o).unwrap();
+        let mut only = ShmBus::open(
+            "filters",
+            &o.clone()
+                .filters([AcceptanceFilter::new(0x100, 0x1FFF_FF00)]),
+        )
+        .unwrap();
+        let mut all = ShmBus::open("filters", &o).unwrap();
+        for id in [0x101, 0x200, 0x201, 0x1FF, 0x102] {
+            tx.send(&CanFrame::new(id, &[]).unwrap()).unwrap();
+        }
+        let ids = |b: &mut ShmBus| {
+            std::iter::from_fn(|| b.try_recv().unwrap())
+                .map(|f| f.id())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(ids(&mut only), [0x101, 0x1FF, 0x102]);
+        assert_eq!(ids(&mut all), [0x101, 0x200, 0x201, 0x1FF, 0x102]);
+        let s = only.stats();
+        assert_eq!((s.rx_frames, s.filtered, s.overruns), (3, 2, 0), "{s:?}");
+        assert_eq!(all.stats().filtered, 0);
     }
 
     #[test]

@@ -2,7 +2,8 @@
 //! `slcan0`) through a raw `CAN_RAW` socket.
 //!
 //! - Only extended (29-bit) data frames are delivered: the socket's kernel filter drops 11-bit
-//!   and remote frames. Sockets on one interface see each other's frames (the kernel's default
+//!   and remote frames, and, opened with acceptance filters ([`SocketCanBus::open_filtered`],
+//!   [`crate::can::BusOptions::filters`]), the frames that pass none of them. Sockets on one interface see each other's frames (the kernel's default
 //!   local loopback) but never their own, like a wire.
 //! - The socket is non-blocking: [`CanBus::try_recv`] returns at once, [`CanBus::recv_timeout`]
 //!   waits in `poll(2)`; [`CanBus::send`] never blocks either, so a full transmit queue
@@ -42,7 +43,9 @@ use socketcan::{
     Socket, SocketOptions,
 };
 
-use super::{BusStats, CanBus, CanError, CanFrame, TimestampedFrame, monotonic_ns};
+use super::{
+    AcceptanceFilter, BusStats, CanBus, CanError, CanFrame, TimestampedFrame, monotonic_ns,
+};
 
 /// True when the running kernel supports SocketCAN (a `CAN_RAW` socket can be created).
 pub fn kernel_has_can() -> bool {
@@ -171,9 +174,30 @@ fn realtime_ns() -> i128 {
         .map_or(0, |d| d.as_nanos() as i128)
 }
 
+/// The kernel filters of a socket with acceptance `filters`: each also requires an extended
+/// data frame (EFF set, RTR clear), and with none, extended data frames pass.
+fn kernel_filters(filters: &[AcceptanceFilter]) -> Vec<CanFilter> {
+    let frame_kind = libc::CAN_EFF_FLAG | libc::CAN_RTR_FLAG;
+    if filters.is_empty() {
+        return vec![CanFilter::new(libc::CAN_EFF_FLAG, frame_kind)];
+    }
+    filters
+        .iter()
+        .map(|f| CanFilter::new(libc::CAN_EFF_FLAG | f.id(), frame_kind | f.mask()))
+        .collect()
+}
+
 impl SocketCanBus {
     /// Opens interface `iface` (non-blocking, extended data frames only, all error frames on).
     pub fn open(iface: &str) -> Result<Self, CanError> {
+        Self::open_filtered(iface, &[])
+    }
+
+    /// Like [`Self::open`], receiving only the extended data frames that pass one of
+    /// `filters` (all of them with none): the kernel applies them (`CAN_RAW_FILTER`), so a
+    /// frame that passes none never wakes the reader. Error frames are not data and are not
+    /// filtered. Tested in the vcan VM suite (`vcan_acceptance_filters_are_the_kernels`).
+    pub fn open_filtered(iface: &str, filters: &[AcceptanceFilter]) -> Result<Self, CanError> {
         let io_err = |what, source| CanError::Io {
             iface: iface.to_string(),
             what,
@@ -226,10 +250,11 @@ impl SocketCanBus {
         socket
             .set_recv_timestamp(true)
             .map_err(|e| io_err("enabling receive timestamps (SO_TIMESTAMPNS)", e))?;
-        // Pass extended data frames only: EFF set, RTR clear.
-        let mask = libc::CAN_EFF_FLAG | libc::CAN_RTR_FLAG;
+        // Pass extended data frames only: EFF set, RTR clear; and of those, the ones that pass
+        // one of the acceptance filters (the kernel ORs a socket's filters).
+        let kernel_filters = kernel_filters(filters);
         socket
-            .set_filters(&[CanFilter::new(libc::CAN_EFF_FLAG, mask)])
+            .set_filters(&kernel_filters)
             .map_err(|e| io_err("setting the receive filter", e))?;
         Ok(Self {
             iface: iface.to_string(),

@@ -6,7 +6,7 @@ use std::str::FromStr;
 use super::loopback::LoopbackBus;
 use super::shm::ShmBus;
 use super::socketcan_bus::SocketCanBus;
-use super::{CanBus, CanError};
+use super::{AcceptanceFilter, CanBus, CanError};
 
 /// Which bus a spec string names.
 ///
@@ -104,11 +104,14 @@ impl BusSpec {
     /// Opens the bus this spec names.
     pub fn open(&self, opts: &BusOptions) -> Result<Box<dyn CanBus + Send>, CanError> {
         Ok(match self {
-            BusSpec::SocketCan(iface) => Box::new(SocketCanBus::open(iface)?),
-            BusSpec::Shm(name) => Box::new(ShmBus::open(name, opts)?),
-            BusSpec::Loopback(name) => {
-                Box::new(LoopbackBus::named(name, opts.get_rx_queue()).participant())
+            BusSpec::SocketCan(iface) => {
+                Box::new(SocketCanBus::open_filtered(iface, opts.get_filters())?)
             }
+            BusSpec::Shm(name) => Box::new(ShmBus::open(name, opts)?),
+            BusSpec::Loopback(name) => Box::new(
+                LoopbackBus::named(name, opts.get_rx_queue())
+                    .participant_filtered(opts.get_filters()),
+            ),
         })
     }
 }
@@ -131,6 +134,7 @@ pub struct BusOptions {
     rx_queue: usize,
     max_participants: usize,
     shm_file_prefix: Option<String>,
+    filters: Vec<AcceptanceFilter>,
 }
 
 impl Default for BusOptions {
@@ -140,6 +144,7 @@ impl Default for BusOptions {
             rx_queue: Self::DEFAULT_RX_QUEUE,
             max_participants: Self::DEFAULT_MAX_PARTICIPANTS,
             shm_file_prefix: Some(Self::DEFAULT_SHM_FILE_PREFIX.to_string()),
+            filters: Vec::new(),
         }
     }
 }
@@ -192,6 +197,34 @@ impl BusOptions {
     pub fn shm_file_prefix(mut self, prefix: impl Into<String>) -> Self {
         self.shm_file_prefix = Some(prefix.into());
         self
+    }
+
+    /// Receive only the frames that pass one of `filters` (see [`AcceptanceFilter`]; none,
+    /// the default, receives everything). Every backend applies them: the kernel for
+    /// `socketcan` (`CAN_RAW_FILTER`), the hub for `loopback`, the participant for `shm`.
+    ///
+    /// ```
+    /// use std::time::Duration;
+    /// use valhil_drivers::can::{AcceptanceFilter, BusOptions, CanBus, CanFrame, open_bus};
+    ///
+    /// let all = BusOptions::new();
+    /// let only_7 = BusOptions::new().filters([AcceptanceFilter::new(7, 0x1FFF_FFFF)]);
+    /// let mut tx = open_bus("loopback:doc-filters", &all).unwrap();
+    /// let mut rx = open_bus("loopback:doc-filters", &only_7).unwrap();
+    /// for id in [5, 7, 9] {
+    ///     tx.send(&CanFrame::new(id, &[]).unwrap()).unwrap();
+    /// }
+    /// assert_eq!(rx.recv_timeout(Duration::from_secs(1)).unwrap().unwrap().id(), 7);
+    /// assert_eq!(rx.try_recv().unwrap(), None);
+    /// ```
+    pub fn filters(mut self, filters: impl IntoIterator<Item = AcceptanceFilter>) -> Self {
+        self.filters = filters.into_iter().collect();
+        self
+    }
+
+    /// The acceptance filters (empty: every frame is received).
+    pub fn get_filters(&self) -> &[AcceptanceFilter] {
+        &self.filters
     }
 
     /// The iceoryx2 file prefix (`None`: iceoryx2's own default, `iox2_`).

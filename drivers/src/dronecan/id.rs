@@ -8,7 +8,7 @@
 //!              destination node ID, bit 7 = 1, bits 6..0 source node ID
 //! ```
 
-use crate::can::EXTENDED_ID_MAX;
+use crate::can::{AcceptanceFilter, EXTENDED_ID_MAX};
 
 /// Why a value is not a valid identifier field.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -140,6 +140,23 @@ impl CanId {
                 data_type_id,
             },
         }
+    }
+
+    /// The acceptance filter passing the frames of broadcast message `data_type_id` from any
+    /// node at any priority, and no service frame: the data type ID's 16 bits and the
+    /// service bit are compared. (An anonymous frame whose discriminator bits happen to
+    /// equal the type ID passes too; a decoder tells it from a message by its zero source.)
+    ///
+    /// ```
+    /// use valhil_drivers::dronecan::{CanId, NodeId, Priority};
+    /// let f = CanId::message_filter(1000);
+    /// let ahrs = CanId::message(Priority::new(16).unwrap(), 1000, NodeId::new(122).unwrap());
+    /// let fix2 = CanId::message(Priority::new(16).unwrap(), 1063, NodeId::new(122).unwrap());
+    /// assert!(f.matches(ahrs.to_raw()));
+    /// assert!(!f.matches(fix2.to_raw()));
+    /// ```
+    pub fn message_filter(data_type_id: u16) -> AcceptanceFilter {
+        AcceptanceFilter::new(u32::from(data_type_id) << 8, 0x00FF_FF80)
     }
 
     /// Packs into the 29-bit identifier.

@@ -29,11 +29,11 @@ pub mod geodetic;
 
 use serde::{Deserialize, Serialize};
 
-use crate::can::{CanBus, CanError, CanFrame};
+use crate::can::{AcceptanceFilter, CanBus, CanError, CanFrame};
 use crate::config::{ConfigError, key, ms_to_ns, positive};
 use crate::dronecan::{
-    AhrsSolution, Decoder, ErrorReason, Fix2, FixStatus, KnownMessage, NodeId, ReassemblerConfig,
-    RxStats,
+    AhrsSolution, CanId, Decoder, ErrorReason, Fix2, FixStatus, KnownMessage, Message, NodeId,
+    ReassemblerConfig, RxStats,
 };
 use frames::{
     enu_flu_from_ned_frd, euler_from_rotation, euler_rates_from_body_rates, frd_to_flu,
@@ -189,6 +189,28 @@ pub struct SensorReader {
 }
 
 impl SensorReader {
+    /// The acceptance filters of a bus participant that feeds only a reader: they pass
+    /// `ahrs.Solution` and `gnss.Fix2` from any node (so frames from an unexpected node are
+    /// still seen and counted as [`SensorReaderCounters::wrong_source`]) and nothing else, so ESC
+    /// traffic never reaches the reader. On SocketCAN the kernel applies them, and the other
+    /// frames no longer wake the reading process (see [`crate::can::AcceptanceFilter`]).
+    ///
+    /// ```
+    /// use valhil_drivers::can::passes;
+    /// use valhil_drivers::dronecan::{CanId, NodeId, Priority};
+    /// use valhil_drivers::sensors::SensorReader;
+    /// let id = |t| CanId::message(Priority::new(16).unwrap(), t, NodeId::new(5).unwrap()).to_raw();
+    /// let f = SensorReader::bus_filters();
+    /// assert!(passes(&f, id(1000)) && passes(&f, id(1063)));
+    /// assert!(!passes(&f, id(1030)) && !passes(&f, id(1034))); // esc.RawCommand, esc.Status
+    /// ```
+    pub fn bus_filters() -> [AcceptanceFilter; 2] {
+        [
+            CanId::message_filter(AhrsSolution::DATA_TYPE_ID),
+            CanId::message_filter(Fix2::DATA_TYPE_ID),
+        ]
+    }
+
     /// A reader; fails when the configuration is invalid.
     pub fn new(config: SensorReaderConfig) -> Result<Self, SensorReaderError> {
         config.validate("reader")?;

@@ -35,7 +35,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use valhil_drivers::can::{BusOptions, CanBus, open_bus};
+use valhil_drivers::can::{AcceptanceFilter, BusOptions, CanBus, open_bus};
 
 use crate::config::{Config, Schedule};
 use crate::ipc::samples::{self, Event, EventCode, EventLevel, LoopHealth, NodeId};
@@ -444,8 +444,14 @@ impl NodeContext {
 
     /// Opens the CAN bus of `run.bus` (a node opens one participant per use).
     pub fn bus(&self) -> Result<Box<dyn CanBus + Send>> {
+        self.bus_filtered(&[])
+    }
+
+    /// Opens the CAN bus of `run.bus`, receiving only the frames that pass one of `filters`
+    /// (every frame with none; see [`valhil_drivers::can::AcceptanceFilter`]).
+    pub fn bus_filtered(&self, filters: &[AcceptanceFilter]) -> Result<Box<dyn CanBus + Send>> {
         let spec = &self.cfg.run.bus;
-        let opts = BusOptions::default();
+        let opts = BusOptions::default().filters(filters.iter().copied());
         open_bus(spec, &opts)
             .with_context(|| format!("opening CAN bus `{spec}` (config key run.bus)"))
     }

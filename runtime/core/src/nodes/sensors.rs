@@ -4,6 +4,12 @@
 //! the AHRS solution it holds (the sender's send time on the `shm` bus, the kernel's receive
 //! stamp on SocketCAN): where the end-to-end latency of a run starts.
 //!
+//! Its bus participant receives only `ahrs.Solution` and `gnss.Fix2` frames
+//! ([`SensorReader::bus_filters`]): on SocketCAN the kernel drops every other frame before it
+//! wakes the node; on the `shm` bus the participant drops them as it drains the bus (they
+//! still wake it there: that bus has one wake-up for every frame). Its journal's tape holds
+//! the frames that passed.
+//!
 //! On its timer (`run.schedule = "timer"`) the node publishes an estimate at every tick at
 //! which the sources are fresh, new or not. Triggered, it waits on the bus for the next AHRS
 //! solution ([`SensorsNode::wait_for_ahrs`]) and publishes once per new solution.
@@ -159,7 +165,10 @@ pub fn open(ctx: &mut NodeContext) -> Result<(ProcessSensors, SensorsPorts)> {
         1024,
     )?;
     let tape = journal.as_ref().map(|_| Tape::default());
-    let node = SensorsNode::new(&cfg, TapedBus::new(ctx.bus()?, tape.clone()))?;
+    // Only the AHRS and GNSS frames: on SocketCAN the kernel drops the rest (ESC commands
+    // and statuses, a few thousand frames a second) before they wake this process.
+    let bus = ctx.bus_filtered(&SensorReader::bus_filters())?;
+    let node = SensorsNode::new(&cfg, TapedBus::new(bus, tape.clone()))?;
     let state = ctx.services.publisher::<StateEstimate>(Stream::State)?;
     let wake = ctx.services.waker(Stream::State)?;
     Ok((
