@@ -22,6 +22,11 @@
 //!   The floor is the bus hop plus twice the sample hop, median for median and p99 for p99:
 //!   what a chain that did nothing but wake and pass its sample would take.
 //!
+//! **The config.** Every run flies the base config (`valhil bench chain --config`, the key
+//! defaults without it) with `run.schedule` set to the run's, `run.auto_arm` on and emulated
+//! Tic boards ([`config`]); `--fifo N` puts the four loops under `SCHED_FIFO` at priority N,
+//! strictly (a run refuses to start without the privilege).
+//!
 //! On a 2-core machine the runs measure the scheduler as much as the code; read the figures
 //! with the machine they were taken on. No test asserts on them.
 
@@ -32,7 +37,7 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use iceoryx2::prelude::*;
 use serde::Serialize;
-use valhil_core::config::Schedule;
+use valhil_core::config::{Config, Schedule};
 use valhil_core::ipc::samples::{StateEstimate, now_ns};
 use valhil_core::stats::median_of_finite;
 use valhil_core::supervisor::{LatencyFigures, RunSummary};
@@ -54,6 +59,8 @@ pub struct ChainRun {
     pub tracks: bool,
     /// Deadline misses, all loops.
     pub misses: u64,
+    /// `valhil run`'s exit status (0: the run ended as planned; 4 a failsafe, 5 a crash).
+    pub exit_code: Option<i32>,
 }
 
 /// One schedule's figures over its runs: medians of the per-run figures.
@@ -105,24 +112,44 @@ pub struct ChainBench {
     pub timer_over_triggered_median: f64,
     /// `--duration-s`, if the runs were cut short.
     pub duration_s: Option<f64>,
+    /// `--fifo`: the loops' `SCHED_FIFO` priority, if any.
+    pub sched_fifo_priority: Option<u8>,
 }
 
-/// The config each run flies: the default mission at 3.37 kg, on `schedule`.
-pub fn config(schedule: Schedule) -> String {
-    format!(
-        "[run]\nauto_arm = true\nschedule = \"{}\"\n[run.tic]\nports = [\"emulated\"]\n",
-        schedule.name()
-    )
+/// The config a run on `schedule` flies, as TOML: `base` (the mission at its payload, 3.37 kg
+/// by default) with `run.schedule` set, `run.auto_arm` on, emulated Tic boards, and with
+/// `fifo` the four loops under `SCHED_FIFO` at that priority (strict).
+///
+/// ```
+/// use valhil_core::config::{Config, Schedule};
+/// let mut base = Config::default();
+/// base.run.payload_kg = 0.5;
+/// let toml = valhil_bench::chain::config(&base, Schedule::Timer, Some(10)).unwrap();
+/// let cfg = Config::from_toml_str(&toml, "chain.toml").unwrap();
+/// assert_eq!((cfg.run.schedule, cfg.run.payload_kg), (Schedule::Timer, 0.5));
+/// assert_eq!(cfg.run.realtime.sensors.sched_fifo_priority, Some(10));
+/// assert!(valhil_bench::chain::config(&base, Schedule::Timer, Some(0)).is_err());
+/// ```
+pub fn config(base: &Config, schedule: Schedule, fifo: Option<u8>) -> Result<String> {
+    let mut cfg = base.clone();
+    cfg.run.schedule = schedule;
+    cfg.run.auto_arm = true;
+    cfg.run.tic.ports = vec!["emulated".into()];
+    if let Some(p) = fifo {
+        crate::logger::set_fifo(&mut cfg, p)?;
+    }
+    toml::to_string(&cfg).context("writing the chain bench's config")
 }
 
 fn one_run(
     exe: &Path,
     dir: &Path,
+    toml: &str,
     schedule: Schedule,
-    duration_s: Option<f64>,
+    opts: &ChainOptions,
 ) -> Result<ChainRun> {
     let cfg = dir.join(format!("{}.toml", schedule.name()));
-    std::fs::write(&cfg, config(schedule)).with_context(|| format!("writing {}", cfg.display()))?;
+    std::fs::write(&cfg, toml).with_context(|| format!("writing {}", cfg.display()))?;
     let bus = format!("shm:benchchain{}", std::process::id());
     let mut cmd = Command::new(exe);
     cmd.arg("run")
@@ -130,7 +157,7 @@ fn one_run(
         .arg(&cfg)
         .args(["--json", "--no-logger", "--bus", &bus])
         .current_dir(dir);
-    if let Some(d) = duration_s {
+    if let Some(d) = opts.duration_s {
         cmd.args(["--duration", &d.to_string()]);
     }
     let out = cmd.output().context("spawning valhil run")?;
@@ -141,7 +168,28 @@ fn one_run(
             String::from_utf8_lossy(&out.stderr)
         )
     })?;
+    if !out.status.success() {
+        // A run that failed safe or crashed still has a summary: its figures count, and what
+        // went wrong is said here (its warnings and errors, when they came) and in the report
+        // (`exit_code`, `tracks`).
+        eprintln!(
+            "bench chain: the {} run ended with {}; its warnings and errors:",
+            schedule.name(),
+            out.status
+        );
+        for e in s
+            .events
+            .iter()
+            .filter(|e| e.level == "warn" || e.level == "error")
+        {
+            eprintln!(
+                "  {:8.3} s  {:<10} {:<16} {}",
+                e.t_s, e.node, e.code, e.text
+            );
+        }
+    }
     Ok(ChainRun {
+        exit_code: out.status.code(),
         schedule: schedule.name().into(),
         sensor_to_esc: s.sensor_to_esc,
         state_to_command: s.state_to_command,
@@ -247,15 +295,27 @@ fn mode_of(runs: &[ChainRun], schedule: Schedule) -> ChainMode {
     }
 }
 
-/// Measures the floor, then flies `pairs` pairs of runs with `exe` (the `valhil` binary) in
-/// `dir`, ABBA.
-pub fn bench_chain(
-    exe: &Path,
-    dir: &Path,
-    pairs: usize,
-    duration_s: Option<f64>,
-) -> Result<ChainBench> {
+/// What `valhil bench chain` flies.
+#[derive(Debug, Clone, Default)]
+pub struct ChainOptions {
+    /// Pairs of runs, one per schedule each (at least 1).
+    pub pairs: usize,
+    /// Cut each run short after this long (s); `None`: the whole mission.
+    pub duration_s: Option<f64>,
+    /// The config every run starts from (see [`config`]).
+    pub base: Config,
+    /// The loops' `SCHED_FIFO` priority (1 to 99), if any.
+    pub fifo: Option<u8>,
+}
+
+/// Measures the floor, then flies `opts.pairs` pairs of runs with `exe` (the `valhil` binary)
+/// in `dir`, ABBA.
+pub fn bench_chain(exe: &Path, dir: &Path, opts: &ChainOptions) -> Result<ChainBench> {
+    let pairs = opts.pairs;
     anyhow::ensure!(pairs >= 1, "--pairs {pairs}: at least one pair");
+    // Both configs first: a bad base or priority is refused before anything is measured.
+    let timer_toml = config(&opts.base, Schedule::Timer, opts.fifo)?;
+    let triggered_toml = config(&opts.base, Schedule::Triggered, opts.fifo)?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let bus_hop = shm_one_way_latency(Command::new(exe), &CanBenchConfig::default())
         .context("the bus hop (shm bus between two processes)")?
@@ -276,7 +336,11 @@ pub fn bench_chain(
             [Schedule::Triggered, Schedule::Timer]
         };
         for schedule in order {
-            let r = one_run(exe, dir, schedule, duration_s)?;
+            let toml = match schedule {
+                Schedule::Timer => &timer_toml,
+                Schedule::Triggered => &triggered_toml,
+            };
+            let r = one_run(exe, dir, toml, schedule, opts)?;
             eprintln!(
                 "bench chain: run {} ({}): sensor to ESC median {:.0} us, p99 {:.0} us; rms xy {:.3} m",
                 runs.len() + 1,
@@ -297,7 +361,8 @@ pub fn bench_chain(
         floor,
         runs,
         modes: vec![timer, triggered],
-        duration_s,
+        duration_s: opts.duration_s,
+        sched_fifo_priority: opts.fifo,
     })
 }
 
@@ -307,12 +372,14 @@ impl ChainBench {
         let f = &self.floor;
         let us = |ns: u64| ns as f64 / 1000.0;
         let mut s = format!(
-            "valhil bench chain: sensor frame sent to ESC command frame sent, {} pairs of runs (ABBA){}\n",
+            "valhil bench chain: sensor frame sent to ESC command frame sent, {} pairs of runs (ABBA){}{}\n",
             self.runs.len() / 2,
             self.duration_s.map_or_else(
                 || ", whole mission".to_string(),
                 |d| format!(", {d:.0} s each")
-            )
+            ),
+            self.sched_fifo_priority
+                .map_or_else(String::new, |p| format!(", loops under SCHED_FIFO {p}"))
         );
         s += &format!(
             "  floor: bus hop median {:.1} us (p99 {:.1}) + 2 x sample hop median {:.1} us (p99 {:.1}) = median {:.1} us, p99 {:.1} us\n",
@@ -325,7 +392,7 @@ impl ChainBench {
         );
         for (i, r) in self.runs.iter().enumerate() {
             s += &format!(
-                "  run {:2} {:9}  sensor to ESC median {:7.1} us  p99 {:7.1} us  max {:8.1} us  state to command median {:6.1} us  rms xy {:.3} m  misses {}\n",
+                "  run {:2} {:9}  sensor to ESC median {:7.1} us  p99 {:7.1} us  max {:8.1} us  state to command median {:6.1} us  rms xy {:.3} m  misses {}{}\n",
                 i + 1,
                 r.schedule,
                 r.sensor_to_esc.median_us,
@@ -333,7 +400,11 @@ impl ChainBench {
                 r.sensor_to_esc.max_us,
                 r.state_to_command.median_us,
                 r.rms_xy_m,
-                r.misses
+                r.misses,
+                match r.exit_code {
+                    Some(0) => String::new(),
+                    c => format!("  EXIT {c:?}"),
+                }
             );
         }
         for m in &self.modes {
@@ -356,17 +427,24 @@ impl ChainBench {
 mod tests {
     use super::*;
 
+    /// The two configs differ only in the schedule, and keep every key of the base; the
+    /// base's own schedule does not leak into either.
     #[test]
     fn the_two_configs_differ_only_in_the_schedule() {
-        use valhil_core::config::Config;
-        let a = Config::from_toml_str(&config(Schedule::Timer), "a").unwrap();
-        let mut b = Config::from_toml_str(&config(Schedule::Triggered), "b").unwrap();
+        let mut base = Config::default();
+        base.run.payload_kg = 0.25;
+        base.run.schedule = Schedule::Timer;
+        let read = |s| Config::from_toml_str(&config(&base, s, None).unwrap(), "c").unwrap();
+        let (a, mut b) = (read(Schedule::Timer), read(Schedule::Triggered));
         assert_eq!(
             (a.run.schedule, b.run.schedule),
             (Schedule::Timer, Schedule::Triggered)
         );
+        assert_eq!((a.run.payload_kg, a.run.auto_arm), (0.25, true));
+        assert_eq!(a.run.tic.ports, ["emulated"]);
         b.run.schedule = Schedule::Timer;
         assert_eq!(a, b);
+        assert_eq!(a.run.realtime, base.run.realtime);
     }
 
     /// The sample hop measures something: every round trip of the two threads gives one

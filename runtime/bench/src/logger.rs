@@ -135,14 +135,22 @@ fn one_run(
 /// The built-in run config (`deploy/sim.toml`) with the four loops under `SCHED_FIFO` at
 /// `priority`, as TOML.
 pub fn fifo_config(priority: u8) -> Result<String> {
-    anyhow::ensure!(
-        (1..=99).contains(&priority),
-        "--fifo {priority}: a SCHED_FIFO priority is 1 to 99"
-    );
     let mut cfg = valhil_core::config::Config::from_toml_str(
         valhil_core::supervisor::SIM_TOML,
         "deploy/sim.toml",
     )?;
+    set_fifo(&mut cfg, priority)?;
+    toml::to_string(&cfg).context("writing the bench's config")
+}
+
+/// Puts the four loops of `cfg` (plant, sensors, control, actuators) under `SCHED_FIFO` at
+/// `priority`, strictly: a run refuses to start rather than fly at the normal priority when
+/// the scheduler is not granted, so a bench never reports the wrong comparison.
+pub fn set_fifo(cfg: &mut valhil_core::config::Config, priority: u8) -> Result<()> {
+    anyhow::ensure!(
+        (1..=99).contains(&priority),
+        "--fifo {priority}: a SCHED_FIFO priority is 1 to 99"
+    );
     let rt = &mut cfg.run.realtime;
     for node in [
         &mut rt.plant,
@@ -151,11 +159,9 @@ pub fn fifo_config(priority: u8) -> Result<String> {
         &mut rt.actuators,
     ] {
         node.sched_fifo_priority = Some(priority);
-        // Refuse to fly at the normal priority when SCHED_FIFO is not granted: the bench
-        // would report the wrong comparison.
         node.strict = true;
     }
-    toml::to_string(&cfg).context("writing the bench's config")
+    Ok(())
 }
 
 /// Flies `pairs` pairs of `duration_s` runs with `exe` (the `valhil` binary), in scratch

@@ -2,8 +2,17 @@
 //! `valhil-bench` and a print of its report.
 
 use anyhow::{Context, Result};
-use clap::Subcommand;
+use clap::{Args, Subcommand};
 use valhil_lab::command::{Common, f64_in, load_config, threads, u64_in, usize_in};
+
+/// The output option of a bench that flies a configuration of its own, or none: it takes no
+/// `--config` (clap refuses one, rather than the bench ignoring it).
+#[derive(Args, Debug, Clone)]
+pub struct Output {
+    /// Print one JSON document on stdout instead of tables.
+    #[arg(long)]
+    pub json: bool,
+}
 
 use crate::print_report;
 
@@ -14,7 +23,7 @@ pub enum BenchWhat {
     /// sample's, measured in the same run.
     Can {
         #[command(flatten)]
-        common: Common,
+        common: Output,
         /// Round trips per series (1..=10^7).
         #[arg(long, default_value_t = 2000, value_parser = usize_in(1, 10_000_000))]
         rounds: usize,
@@ -23,7 +32,7 @@ pub enum BenchWhat {
     /// UDP over loopback, and a crossbeam channel between threads, in the same run.
     Ipc {
         #[command(flatten)]
-        common: Common,
+        common: Output,
         /// Round trips per transport (1..=10^7).
         #[arg(long, default_value_t = 20_000, value_parser = usize_in(1, 10_000_000))]
         rounds: usize,
@@ -31,7 +40,7 @@ pub enum BenchWhat {
     /// 1 kHz wake jitter of valhil's loop against a bare clock_nanosleep loop, in one run.
     Loop {
         #[command(flatten)]
-        common: Common,
+        common: Output,
         /// Total time, split between the two loops (s, 0.1..=600).
         #[arg(long, default_value_t = 20.0, value_parser = f64_in(0.1, 600.0, "s"))]
         duration_s: f64,
@@ -46,7 +55,7 @@ pub enum BenchWhat {
     /// paired runs (ABBA order), and the logger's sustained throughput.
     Logger {
         #[command(flatten)]
-        common: Common,
+        common: Output,
         /// Pairs of runs (one with the logger, one without; 1..=1000).
         #[arg(long, default_value_t = 3, value_parser = usize_in(1, 1000))]
         pairs: usize,
@@ -72,7 +81,7 @@ pub enum BenchWhat {
     /// paired hovers (ABBA order).
     Faults {
         #[command(flatten)]
-        common: Common,
+        common: Output,
         /// Pairs of runs (1..=1000).
         #[arg(long, default_value_t = 3, value_parser = usize_in(1, 1000))]
         pairs: usize,
@@ -85,7 +94,7 @@ pub enum BenchWhat {
     /// per minute, and each journal replayed here, timed (speed as a multiple of real time).
     Journal {
         #[command(flatten)]
-        common: Common,
+        common: Output,
         /// Pairs of runs (1..=1000).
         #[arg(long, default_value_t = 3, value_parser = usize_in(1, 1000))]
         pairs: usize,
@@ -106,13 +115,17 @@ pub enum BenchWhat {
         /// Cut each run short after this long (s, 5..=3600) [default: the whole mission].
         #[arg(long, value_parser = f64_in(5.0, 3600.0, "s"))]
         duration_s: Option<f64>,
+        /// Fly the four loops under SCHED_FIFO at this priority (1 to 99; 0 = the normal
+        /// scheduler), strictly: a run refuses to start without CAP_SYS_NICE or root.
+        #[arg(long, default_value_t = 0)]
+        fifo: u8,
     },
     /// A long `valhil run` (the mission, then a hold): per node and the logger, RSS at the
     /// start and the end (growth target < 1 MB/h), deadline misses, lost samples, and the
     /// recording's size once a minute.
     Soak {
         #[command(flatten)]
-        common: Common,
+        common: Output,
         /// Length of the run (s).
         #[arg(long, default_value_t = 3600.0)]
         duration_s: f64,
@@ -204,9 +217,16 @@ pub fn bench(what: BenchWhat) -> Result<()> {
             common,
             pairs,
             duration_s,
+            fifo,
         } => {
+            let opts = valhil_bench::chain::ChainOptions {
+                pairs,
+                duration_s,
+                base: load_config(&common.config)?,
+                fifo: (fifo > 0).then_some(fifo),
+            };
             let r = with_scratch("chain", |exe, dir| {
-                valhil_bench::chain::bench_chain(exe, dir, pairs, duration_s)
+                valhil_bench::chain::bench_chain(exe, dir, &opts)
             })?;
             print_report(common.json, &r, |r| r.render())
         }
@@ -268,7 +288,7 @@ fn bench_sim(common: &Common, steps: u64) -> Result<()> {
     Ok(())
 }
 
-fn bench_can(common: &Common, rounds: usize) -> Result<()> {
+fn bench_can(common: &Output, rounds: usize) -> Result<()> {
     use valhil_bench::can::{BenchConfig, DEFAULT_ITERATIONS, bench_codec, shm_one_way_latency};
     let exe = std::env::current_exe().context("finding this program's path")?;
     let cfg = BenchConfig {

@@ -69,9 +69,8 @@ enum Command {
     /// start; 4 the actuators entered failsafe; 5 the plant crashed. When several apply, the
     /// highest wins.
     Run(run::RunArgs),
-    /// Replay journals (`valhil run --journal`) on the recorded inputs and compare every
-    /// output bit for bit; exit status 1 on any difference. Only the control node is
-    /// journaled so far.
+    /// Replay journals (`valhil run --journal`: every node's) on the recorded inputs and
+    /// compare every output bit for bit; exit status 1 on any difference.
     Replay(replay::ReplayArgs),
     /// Run scenarios (faults with the behaviour intended) as full HIL runs and print one
     /// verdict per expectation.

@@ -79,6 +79,32 @@ fn experiment_options_out_of_range_are_refused_by_name() {
     );
 }
 
+/// A bench that flies a configuration of its own takes no `--config` (it would be ignored):
+/// clap refuses it by name. `bench chain` and `bench sim` read theirs: a key out of range in
+/// it is refused by name before anything is measured, as is a `--fifo` priority above 99.
+#[test]
+fn benches_refuse_a_config_they_would_ignore_and_read_the_one_they_take() {
+    let dir = std::env::temp_dir().join(format!("valhil-bench-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[run]\ntrigger_timeout_s = 5.0\n").unwrap();
+    let cfg = cfg.to_str().unwrap();
+    for bench in ["can", "ipc", "loop", "logger", "faults", "journal", "soak"] {
+        refused(&["bench", bench, "--config", cfg], &["'--config'"]);
+    }
+    for bench in ["chain", "sim"] {
+        refused(
+            &["bench", bench, "--config", cfg],
+            &["run.trigger_timeout_s", "bad.toml"],
+        );
+    }
+    refused(
+        &["bench", "chain", "--fifo", "100", "--pairs", "1"],
+        &["--fifo 100", "1 to 99"],
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn step_duration_that_would_exhaust_memory_at_a_fine_step_is_refused() {
     let dir = std::env::temp_dir().join(format!("valhil-ranges-{}", std::process::id()));
