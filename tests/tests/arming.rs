@@ -374,7 +374,24 @@ fn realtime_priority_is_applied_to_the_control_loop() {
     );
     assert!(start.contains("SCHED_FIFO 10"), "{start}");
     let control = node_pid("control", &prefix);
-    let threads = thread_schedulers(control);
+    let is_writer = |tid: i32| {
+        std::fs::read_to_string(format!("/proc/{control}/task/{tid}/comm"))
+            .is_ok_and(|c| c.trim() == "valhil-journal")
+    };
+    // SAFETY: getpriority(2) of one thread id; no memory involved.
+    let nice_of = |tid: i32| unsafe { libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t) };
+    // The writer thread names itself and lowers its own priority as it starts, which may be
+    // after the start event was read (it was once, in the test command): wait for both.
+    let mut threads = Vec::new();
+    wait_for(
+        "the control node's journal writer thread at nice 10",
+        || {
+            threads = thread_schedulers(control);
+            threads
+                .iter()
+                .any(|&(tid, _, _)| is_writer(tid) && nice_of(tid) == 10)
+        },
+    );
     // The loop runs on the node's main thread (tid = pid).
     assert!(
         threads
@@ -384,10 +401,7 @@ fn realtime_priority_is_applied_to_the_control_loop() {
     );
     let writer: Vec<_> = threads
         .iter()
-        .filter(|&&(tid, _, _)| {
-            std::fs::read_to_string(format!("/proc/{control}/task/{tid}/comm"))
-                .is_ok_and(|c| c.trim() == "valhil-journal")
-        })
+        .filter(|&&(tid, _, _)| is_writer(tid))
         .collect();
     assert_eq!(writer.len(), 1, "{threads:?}");
     let (wtid, wpolicy, _) = *writer[0];
@@ -396,9 +410,7 @@ fn realtime_priority_is_applied_to_the_control_loop() {
         libc::SCHED_OTHER,
         "the journal writer: {threads:?}"
     );
-    // SAFETY: getpriority(2) of one thread id; no memory involved.
-    let nice = unsafe { libc::getpriority(libc::PRIO_PROCESS, wtid as libc::id_t) };
-    assert_eq!(nice, 10, "the journal writer's nice value");
+    assert_eq!(nice_of(wtid), 10, "the journal writer's nice value");
     let sensors = node_pid("sensors", &prefix);
     assert!(
         thread_schedulers(sensors)

@@ -289,10 +289,15 @@ fn run_refuses_a_bus_another_controller_commands() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// `run.rates.<node>_hz` sets each loop's rate, seen from outside in the summary: with the
-/// plant at 500 Hz, the sensors at 250 Hz and the actuators at 100 Hz, their tick counts stand
-/// to the control loop's (1 kHz, the default) as about 1/2, 1/4 and 1/10. (Each count is
-/// within 20 % of that ratio: the loops start a few hundred ms apart, no timing is judged.)
+/// `run.rates.<node>_hz` sets each loop's rate on the timer schedule, seen from outside in the
+/// summary: with the plant at 500 Hz, the sensors at 250 Hz and the actuators at 100 Hz, their
+/// tick counts stand to the control loop's (1 kHz, the default) as about 1/2, 1/4 and 1/10,
+/// where with the keys ignored they would stand at 1, 1 and 0.4 (the defaults). Each ratio is
+/// judged closer to the configured one than to the default's, on a log scale (below their
+/// geometric mean), and above half the configured one. Not within a fixed 20 %: on a starved
+/// host (seen twice in the test command on the 2-vCPU EPYC VM: control lost 36 % of its
+/// ticks, the plant 28 %, the actuators 5 %) the fastest loop skips the most slots, which
+/// moves every ratio up; no timing is judged.
 #[test]
 fn rate_keys_set_each_loops_rate() {
     let _one = serial();
@@ -302,7 +307,7 @@ fn rate_keys_set_each_loops_rate() {
         &dir,
         "rates.toml",
         &format!(
-            "[run]\nprefix = \"{prefix}\"\nauto_arm = false\n\
+            "[run]\nprefix = \"{prefix}\"\nauto_arm = false\nschedule = \"timer\"\n\
              [run.rates]\nplant_hz = 500.0\nsensors_hz = 250.0\nactuators_hz = 100.0\n"
         ),
     );
@@ -316,11 +321,17 @@ fn rate_keys_set_each_loops_rate() {
     let ticks = |n: &str| doc["loops"][n]["ticks"].as_u64().unwrap_or(0) as f64;
     let control = ticks("control");
     assert!(control > 1000.0, "control ticked: {}", doc["loops"]);
-    for (node, want) in [("plant", 0.5), ("sensors", 0.25), ("actuators", 0.1)] {
+    for (node, want, ignored) in [
+        ("plant", 0.5, 1.0),
+        ("sensors", 0.25, 1.0),
+        ("actuators", 0.1, 0.4),
+    ] {
         let ratio = ticks(node) / control;
+        let boundary = f64::sqrt(want * ignored);
         assert!(
-            (ratio / want - 1.0).abs() < 0.2,
-            "{node}: {} ticks, {ratio:.3} of control's {control} (want {want}): {}",
+            ratio > want / 2.0 && ratio < boundary,
+            "{node}: {} ticks, {ratio:.3} of control's {control} (want {want}, below {boundary:.3}; \
+             {ignored} if the key were ignored): {}",
             ticks(node),
             doc["loops"]
         );

@@ -262,20 +262,25 @@ fn replays_identically(journals: &[(PathBuf, u64)], dir: &Path) {
     );
 }
 
-/// On the timer schedule (the config's default).
+/// On the timer schedule.
 #[test]
 fn a_run_with_journal_replays_to_zero_differences() {
     let _one = serial();
-    let (journals, dir) = record("replay-flag", &["--journal"], false, "");
+    let (journals, dir) = record(
+        "replay-flag",
+        &["--journal"],
+        false,
+        "schedule = \"timer\"\n",
+    );
     replays_identically(&journals, &dir);
 }
 
-/// On the triggered schedule (`deploy/sim.toml`'s), where the sensors read the bus while
-/// they wait for an AHRS solution, and the journal key instead of the flag.
+/// On the triggered schedule (the key's default), where the sensors read the bus while they
+/// wait for an AHRS solution, and the journal key instead of the flag.
 #[test]
 fn the_run_journal_key_journals_every_node_on_the_triggered_schedule() {
     let _one = serial();
-    let (journals, dir) = record("replay-key", &[], true, "schedule = \"triggered\"\n");
+    let (journals, dir) = record("replay-key", &[], true, "");
     sensors_received_only_sensor_frames(&journals[3].0);
     replays_identically(&journals, &dir);
 }

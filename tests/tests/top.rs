@@ -218,9 +218,9 @@ fn top_in_tmux_shows_a_live_run_arms_it_and_sees_it_end() {
     );
     let rate = control_rate_hz(&s).unwrap();
     assert!(rate > 0.0, "control rate {rate}:\n{s}");
-    // This config leaves `run.schedule` at its default: every loop on its timer.
+    // This config leaves `run.schedule` at its default: every loop but the plant's triggered.
     assert!(
-        line(&s, "control").is_some_and(|l| l.split_whitespace().nth(2) == Some("timer")),
+        line(&s, "control").is_some_and(|l| l.split_whitespace().nth(2) == Some("triggered")),
         "the control loop's schedule:\n{s}"
     );
     for node in ["plant", "sensors", "actuators"] {

@@ -248,6 +248,7 @@ simulated_plant = true
 auto_arm = true
 watchdog_timeout_s = 2.0
 stop_on_crash = false
+schedule = "timer"
 
 [run.rates]
 plant_hz = 200.0
@@ -363,7 +364,7 @@ ok = (d["bus"] == "vcan0" and d["reached_altitude"] and not d["crashed"]
       and d["failsafes"] == 0 and d["can_frames"] > 0)
 if not ok:
     print("the run must reach altitude over vcan0 without crash or failsafe", file=sys.stderr)
-# This step flies the timers (the config's default; scenario-vcan0 flies triggered).
+# This step flies the timers (its config sets them; scenario-vcan0 flies the default, triggered).
 timers = all(d["loops"][n].get("schedule") == "timer" for n in ("sensors", "control", "actuators"))
 if not timers:
     print("the run over vcan0 did not fly the timer schedule:",

@@ -125,10 +125,11 @@ pub struct FaultsBench {
     pub control_median_ratio: f64,
 }
 
-/// The hover both runs fly, with or without the injector.
+/// The hover both runs fly, with or without the injector, on the timer schedule (wake jitter
+/// against a timer is what the bench compares, as when its figures were first taken).
 pub fn config(injector: bool) -> String {
     format!(
-        "[run]\npayload_kg = 0.5\nauto_arm = true\nfault_injection = {injector}\n\
+        "[run]\npayload_kg = 0.5\nauto_arm = true\nschedule = \"timer\"\nfault_injection = {injector}\n\
          [mission]\naltitude_m = 2.0\nwaypoints_m = [[0.0, 0.0]]\nhold_s = 600.0\n"
     )
 }

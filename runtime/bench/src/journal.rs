@@ -58,10 +58,10 @@ pub struct JournalBench {
     pub median_replay_speed_x: [f64; 4],
 }
 
-/// The hover every run flies, journaled or not.
+/// The hover every run flies, journaled or not, on the timer schedule.
 pub fn config(journal: bool) -> String {
     format!(
-        "[run]\npayload_kg = 0.5\nauto_arm = true\njournal = {journal}\n\
+        "[run]\npayload_kg = 0.5\nauto_arm = true\nschedule = \"timer\"\njournal = {journal}\n\
          [mission]\naltitude_m = 2.0\nwaypoints_m = [[0.0, 0.0]]\nhold_s = 600.0\n"
     )
 }

@@ -55,13 +55,15 @@ impl Default for SimConfig {
 pub enum Schedule {
     /// Each loop wakes on its own timer at `run.rates.<node>_hz` and reads the newest input:
     /// every hop waits up to a period.
-    #[default]
     Timer,
     /// Each loop wakes when its input arrives: sensors on a sensor transfer on the bus (a
     /// completed AHRS solution), control on a new `state`, actuators on a new `command`
     /// (iceoryx2 events, no polling). No trigger within `run.trigger_timeout_s` of the last
     /// tick and the tick runs anyway, counted as a deadline miss, so the watchdog and the
     /// failsafe act as under the timer. `run.rates.<node>_hz` does not apply to these loops.
+    /// The default: the whole path, sensor frame to ESC command, about ten times shorter
+    /// than on the timers, with the same tracking (docs/scheduling.md).
+    #[default]
     Triggered,
 }
 
@@ -322,7 +324,7 @@ impl Default for RunConfig {
             candump: true,
             journal: false,
             fault_injection: true,
-            schedule: Schedule::Timer,
+            schedule: Schedule::Triggered,
             trigger_timeout_s: 0.02,
             rates: RatesConfig::default(),
             tic: TicConfig::default(),
