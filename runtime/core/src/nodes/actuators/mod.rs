@@ -657,6 +657,15 @@ mod tests {
         fn events_with(&self, code: EventCode) -> usize {
             self.events.iter().filter(|e| e.1 == code).count()
         }
+
+        /// The text of the first arming refusal (the test fails without one).
+        fn refusal(&self) -> &str {
+            self.events
+                .iter()
+                .find(|e| e.1 == EventCode::ArmRefused)
+                .map(|e| e.2.as_str())
+                .unwrap_or_else(|| panic!("a refusal: {:?}", self.events))
+        }
     }
 
     fn command(sequence: u64, stamped_ns: u64) -> ActuatorCommand {
@@ -907,13 +916,9 @@ mod tests {
             ..ActuatorsInput::default()
         });
         assert_eq!(fb.armed, 0);
-        let refusal = b
-            .events
-            .iter()
-            .find(|e| e.1 == EventCode::ArmRefused)
-            .unwrap_or_else(|| panic!("a refusal: {:?}", b.events));
+        let refusal = b.refusal();
         assert!(
-            refusal.2.contains("1.1 s old") && refusal.2.starts_with("arming refused"),
+            refusal.contains("1.1 s old") && refusal.starts_with("arming refused"),
             "{refusal:?}"
         );
         // Just inside the limit: armed.
@@ -957,13 +962,9 @@ mod tests {
         };
         let fb = arm_with_solution_age(&mut b, 60_000_000);
         assert_eq!(fb.armed, 0, "{:?}", b.events);
-        let refusal = b
-            .events
-            .iter()
-            .find(|e| e.1 == EventCode::ArmRefused)
-            .unwrap_or_else(|| panic!("a refusal: {:?}", b.events));
+        let refusal = b.refusal();
         assert!(
-            refusal.2.contains("attitude stale") && refusal.2.contains("60 ms old, limit 50 ms"),
+            refusal.contains("attitude stale") && refusal.contains("60 ms old, limit 50 ms"),
             "{refusal:?}"
         );
         let fb = arm_with_solution_age(&mut b, 10_000_000);
